@@ -1,0 +1,3 @@
+from ppo_nerf.cli import main
+
+raise SystemExit(main())
