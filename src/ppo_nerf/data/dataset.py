@@ -1,0 +1,141 @@
+"""Entry point of the data layer: ``load_dataset(path, split, downscale)``.
+
+The format is detected from the folder: ``transforms_{split}.json`` -> Blender /
+NeRF-synthetic (:mod:`ppo_nerf.data.blender`); otherwise ``transforms.json`` ->
+instant-ngp / nerfstudio (:mod:`ppo_nerf.data.instant_ngp`). Every bad input raises
+:class:`ppo_nerf.errors.DatasetError` with one line naming the file and the problem.
+
+``downscale N`` box-filters premultiplied RGBA over N x N blocks (see
+:func:`ppo_nerf.data.images.downscale_area`); sizes not divisible by N are floored by
+cropping the bottom rows / right columns, and intrinsics are divided by N.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ppo_nerf.data.blender import ParsedSplit, parse_blender
+from ppo_nerf.data.cameras import Cameras, focal_from_fov
+from ppo_nerf.data.images import downscale_area, read_image
+from ppo_nerf.data.instant_ngp import parse_instant_ngp
+from ppo_nerf.errors import DatasetError
+
+
+@dataclass
+class SceneDataset:
+    """One split of a dataset, images in memory."""
+
+    images: torch.Tensor  # (N, H, W, 4) float32 in [0, 1], straight alpha
+    cameras: Cameras
+    names: list[str]  # frame names (file stems), e.g. "r_0"
+    aabb: torch.Tensor  # (2, 3) float32 scene box min / max
+    path: str  # dataset folder
+    split: str
+
+    def rgb(self, background: torch.Tensor) -> torch.Tensor:
+        """Images composited on ``background`` (3,): rgb * a + bg * (1 - a) -> (N, H, W, 3)."""
+        bg = torch.as_tensor(background, dtype=self.images.dtype, device=self.images.device).reshape(3)
+        alpha = self.images[..., 3:4]
+        return self.images[..., :3] * alpha + bg * (1.0 - alpha)
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+
+def _list_missing(paths: list[Path]) -> str:
+    shown = ", ".join(str(p) for p in paths[:5])
+    return shown + (f" and {len(paths) - 5} more" if len(paths) > 5 else "")
+
+
+def _resolve_intrinsics(parsed: ParsedSplit, i: int, width: int, height: int) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) in pixels of the loaded (not yet downscaled) image size."""
+    w = parsed.w[i] or width
+    h = parsed.h[i] or height
+    fx = parsed.fl_x[i]
+    fy = parsed.fl_y[i]
+    if fx is None and parsed.angle_x[i] is not None:
+        fx = focal_from_fov(w, parsed.angle_x[i])
+    if fy is None and parsed.angle_y[i] is not None:
+        fy = focal_from_fov(h, parsed.angle_y[i])
+    fx = fy if fx is None else fx
+    fy = fx if fy is None else fy
+    cx = parsed.cx[i] if parsed.cx[i] is not None else w / 2
+    cy = parsed.cy[i] if parsed.cy[i] is not None else h / 2
+    sx, sy = width / w, height / h  # declared w/h may differ from the files' size
+    return fx * sx, fy * sy, cx * sx, cy * sy
+
+
+def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int = 1) -> SceneDataset:
+    """Loads one split of a Blender or instant-ngp/nerfstudio dataset folder."""
+    folder = Path(path)
+    if not folder.exists():
+        raise DatasetError(f"{folder}: dataset folder not found")
+    if not folder.is_dir():
+        raise DatasetError(f"{folder}: not a folder (expected a dataset folder with transforms*.json)")
+    try:
+        os.listdir(folder)
+    except OSError as e:
+        raise DatasetError(f"{folder}: cannot read dataset folder ({e.strerror or e})") from None
+    if not isinstance(downscale, int) or downscale < 1:
+        raise DatasetError(f"{folder}: downscale must be a positive integer, got {downscale!r}")
+
+    blender_json = folder / f"transforms_{split}.json"
+    ngp_json = folder / "transforms.json"
+    if blender_json.is_file():
+        parsed = parse_blender(folder, split)
+    elif ngp_json.is_file():
+        parsed = parse_instant_ngp(folder, split)
+    else:
+        raise DatasetError(f"{folder}: no transforms file (looked for {blender_json.name} and {ngp_json.name})")
+
+    missing = [p for p in parsed.image_paths if not p.is_file()]
+    if missing:
+        raise DatasetError(
+            f"{parsed.json_path}: {len(missing)} of {len(parsed.image_paths)} frame images missing: "
+            f"{_list_missing(missing)}"
+        )
+
+    images, size0 = [], None
+    for p in parsed.image_paths:
+        img = read_image(p)  # (H, W, 4)
+        h, w = img.shape[:2]
+        if size0 is None:
+            size0 = (w, h, p)
+        elif (w, h) != size0[:2]:
+            raise DatasetError(
+                f"{p}: image is {w}x{h} but {size0[2]} is {size0[0]}x{size0[1]} "
+                f"(all images of split '{split}' must have one size)"
+            )
+        if downscale > 1:
+            try:
+                img = downscale_area(img, downscale)
+            except ValueError as e:
+                raise DatasetError(f"{p}: {e}") from None
+        images.append(img)
+    width, height = size0[0], size0[1]
+
+    intr = np.array([_resolve_intrinsics(parsed, i, width, height) for i in range(len(images))], dtype=np.float32)
+    cameras = Cameras(
+        c2w=torch.from_numpy(parsed.c2w.astype(np.float32)),
+        fx=torch.from_numpy(intr[:, 0].copy()),
+        fy=torch.from_numpy(intr[:, 1].copy()),
+        cx=torch.from_numpy(intr[:, 2].copy()),
+        cy=torch.from_numpy(intr[:, 3].copy()),
+        width=width,
+        height=height,
+        distortion=None if parsed.distortion is None else torch.from_numpy(parsed.distortion.copy()),
+    ).downscaled(downscale)
+
+    return SceneDataset(
+        images=torch.from_numpy(np.stack(images)),
+        cameras=cameras,
+        names=parsed.names,
+        aabb=torch.from_numpy(parsed.aabb.astype(np.float32)),
+        path=str(folder),
+        split=split,
+    )
