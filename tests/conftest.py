@@ -1,0 +1,23 @@
+"""Shared pytest fixtures."""
+
+import os
+from pathlib import Path
+
+import pytest
+
+
+def find_lego() -> Path:
+    """Where the NeRF-synthetic lego scene is expected: $PPO_NERF_DATA/lego, else ../shared/data/lego."""
+    env = os.environ.get("PPO_NERF_DATA")
+    if env:
+        return Path(env) / "lego"
+    return Path(__file__).resolve().parents[1].parent / "shared" / "data" / "lego"
+
+
+@pytest.fixture
+def lego_path() -> Path:
+    """The lego dataset folder; skips the test where it is absent."""
+    path = find_lego()
+    if not (path / "transforms_train.json").is_file():
+        pytest.skip(f"lego data not found at {path} (set PPO_NERF_DATA to the folder containing lego)")
+    return path
