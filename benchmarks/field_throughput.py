@@ -1,0 +1,234 @@
+"""Training-step throughput of an Instant-NGP field: hash grid fast path vs eager reference.
+
+One training step = hash encode 2^16 random points + density MLP (32 -> 64 -> 16, ReLU; the
+first output is density) + colour MLP (16 SH + 16 geo -> 64 -> 64 -> 3, sigmoid) + MSE
+backward + Adam step (lr 1e-2, betas (0.9, 0.99), grid eps 1e-15, as the trainer builds it).
+Median of ``--steps`` steps after ``--warmup`` steps, for each fast backend and for the plain
+eager reference (per level, per corner ``table[idx]`` with autograd), in one run. Also times
+the optimizer alone (foreach / fused / lazy row-sparse Adam) and a bare ``index_add_`` of
+N * L * 8 random rows, the memory-bound floor of the backward scatter.
+
+    python benchmarks/field_throughput.py                     # paper defaults, 2^16 points
+    python benchmarks/field_throughput.py --log2-table 15     # a smaller table
+The last line is ``train-step throughput: X M points/s (Y x the eager reference)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))  # run from a checkout without install
+
+from ppo_nerf.encodings import hash_grid_fast  # noqa: E402
+from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding  # noqa: E402
+from ppo_nerf.encodings.spherical_harmonics import sh_encode  # noqa: E402
+
+
+class TinyField(torch.nn.Module):
+    """Hash grid + density MLP + colour MLP, the shape of the NGP field."""
+
+    def __init__(self, cfg: HashGridConfig):
+        super().__init__()
+        self.grid = HashGridEncoding(cfg)
+        self.density_mlp = torch.nn.Sequential(
+            torch.nn.Linear(self.grid.out_dim, 64), torch.nn.ReLU(), torch.nn.Linear(64, 16)
+        )
+        self.colour_mlp = torch.nn.Sequential(
+            torch.nn.Linear(16 + 16, 64), torch.nn.ReLU(),
+            torch.nn.Linear(64, 64), torch.nn.ReLU(),
+            torch.nn.Linear(64, 3), torch.nn.Sigmoid(),
+        )
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.density_mlp(self.grid(x))  # (N, 16)
+        density = torch.exp(h[:, 0])  # trunc_exp in the real field
+        rgb = self.colour_mlp(torch.cat([sh_encode(d, 4), h], dim=-1))  # (N, 3)
+        return density, rgb
+
+
+def param_groups(field: TinyField) -> list[dict]:
+    mlp = list(field.density_mlp.parameters()) + list(field.colour_mlp.parameters())
+    return [{"params": list(field.grid.parameters()), "eps": 1e-15}, {"params": mlp}]
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_training(cfg, optim_kind, data, steps, warmup, device, seed=0):
+    """Median seconds per training step."""
+    torch.manual_seed(seed)
+    field = TinyField(cfg).to(device)
+    groups = param_groups(field)
+    if optim_kind == "fused":
+        opt = hash_grid_fast.make_optimizer(groups, lr=1e-2, betas=(0.9, 0.99))
+    else:  # the trainer's plain construction (foreach step by default)
+        opt = torch.optim.Adam(groups, lr=1e-2, betas=(0.9, 0.99))
+    x, d, target = data
+    times = []
+    for i in range(warmup + steps):
+        sync(device)
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        density, rgb = field(x, d)
+        loss = torch.nn.functional.mse_loss(rgb, target) + 1e-4 * density.mean()
+        loss.backward()
+        opt.step()
+        sync(device)
+        if i >= warmup:
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times), field.grid.backend_for(device)
+
+
+def lazy_adam_step(p, grad, m, v, step, lr=1e-2, b1=0.9, b2=0.99, eps=1e-15):
+    """Row-sparse ("lazy") Adam: update only rows whose gradient is non-zero."""
+    rows = grad.abs().sum(1).nonzero().squeeze(1)
+    g = grad.index_select(0, rows)
+    mr = m.index_select(0, rows).mul_(b1).add_(g, alpha=1 - b1)
+    vr = v.index_select(0, rows).mul_(b2).addcmul_(g, g, value=1 - b2)
+    m.index_copy_(0, rows, mr)
+    v.index_copy_(0, rows, vr)
+    c1, c2 = 1 - b1**step, 1 - b2**step
+    upd = (mr / c1) / ((vr / c2).sqrt_().add_(eps))
+    p.index_add_(0, rows, upd, alpha=-lr)
+    return rows.numel()
+
+
+def micro_benchmarks(cfg, n_points, device, reps=5):
+    """Optimizer-only steps and a bare scatter; returns printable lines."""
+    lines = []
+    grid = HashGridEncoding(HashGridConfig(**{**cfg.__dict__, "backend": "torch"})).to(device)
+    n_rows, F = grid.params.shape
+    L = grid.layout.n_levels
+    x = torch.rand(n_points, 3, device=device)
+    out = grid(x)
+    out.backward(torch.randn_like(out))
+    grad = grid.params.grad.detach().clone()
+    touched = int((grad.abs().sum(1) != 0).sum())
+    lines.append(f"  table rows {n_rows} x F={F} ({n_rows * F / 1e6:.1f} M floats); rows touched per step {touched} ({100 * touched / n_rows:.0f}%)")
+
+    def med(fn):
+        ts = []
+        for _ in range(reps + 1):
+            sync(device)
+            t0 = time.perf_counter()
+            fn()
+            sync(device)
+            ts.append(time.perf_counter() - t0)
+        return statistics.median(ts[1:]) * 1e3
+
+    for kind in ("foreach", "fused"):
+        p = torch.nn.Parameter(grid.params.detach().clone())
+        opt = torch.optim.Adam([p], lr=1e-2, betas=(0.9, 0.99), eps=1e-15, **{kind: True})
+
+        def step():
+            p.grad = grad
+            opt.step()
+
+        lines.append(f"  Adam({kind}=True) step on the table: {med(step):.1f} ms")
+    p = grid.params.detach().clone()
+    m, v = torch.zeros_like(p), torch.zeros_like(p)
+    counter = [0]
+
+    def lazy():
+        counter[0] += 1
+        lazy_adam_step(p, grad, m, v, counter[0])
+
+    lines.append(f"  lazy row-sparse Adam step on the table: {med(lazy):.1f} ms")
+    n_updates = n_points * L * 8
+    idx = torch.randint(0, n_rows, (n_updates,), device=device)
+    src = torch.randn(n_updates, F, device=device)
+
+    def scatter():
+        torch.zeros(n_rows, F, device=device).index_add_(0, idx, src)
+
+    lines.append(f"  bare index_add_ of {n_updates / 1e6:.1f} M random rows into a zero table: {med(scatter):.1f} ms")
+    flat_idx = (idx[:, None] * F + torch.arange(F, device=device)).reshape(-1)
+    flat_src = src.reshape(-1)
+
+    def gather():
+        grid.params.detach().reshape(-1).index_select(0, flat_idx)
+
+    lines.append(f"  bare gather of the same {n_updates / 1e6:.1f} M rows: {med(gather):.1f} ms")
+    del flat_src
+    return lines
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--points", type=int, default=1 << 16, help="points per training step")
+    ap.add_argument("--log2-table", type=int, default=19, help="log2 of the hash table size T")
+    ap.add_argument("--levels", type=int, default=16, help="L, number of levels")
+    ap.add_argument("--steps", type=int, default=10, help="timed steps (fast paths)")
+    ap.add_argument("--ref-steps", type=int, default=3, help="timed steps of the slow eager reference")
+    ap.add_argument("--warmup", type=int, default=2, help="untimed steps first")
+    ap.add_argument("--backend", default="all", choices=["all", "auto", "cpp", "torch"], help="fast backend(s) to time")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    ap.add_argument("--no-reference", action="store_true", help="skip the eager reference (ratio not printed)")
+    ap.add_argument("--no-micro", action="store_true", help="skip optimizer/scatter micro-benchmarks")
+    args = ap.parse_args(argv)
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    if args.device == "auto":
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(args.device)
+    base = HashGridConfig(n_levels=args.levels, n_features_per_level=2, log2_hashmap_size=args.log2_table,
+                          base_resolution=16, max_resolution=2048)
+    if device.type == "cpu":
+        t0 = time.perf_counter()
+        ext = hash_grid_fast.load_extension()
+        ext_note = f"built/loaded in {time.perf_counter() - t0:.1f} s" if ext else f"unavailable: {hash_grid_fast.extension_error()}"
+    else:
+        ext_note = "CPU only, not used on CUDA"
+    print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(f"hash grid L={base.n_levels} F={base.n_features_per_level} T=2^{base.log2_hashmap_size} "
+          f"N_min={base.base_resolution} N_max={base.max_resolution}; {args.points} points/step; "
+          f"median of {args.steps} steps (reference {args.ref_steps}) after {args.warmup} warm-up")
+    print(f"C++ extension: {ext_note}")
+
+    torch.manual_seed(0)
+    x = torch.rand(args.points, 3, device=device)
+    d = torch.nn.functional.normalize(torch.randn(args.points, 3, device=device), dim=-1)
+    target = torch.rand(args.points, 3, device=device)
+    data = (x, d, target)
+
+    if args.backend == "all":
+        backends = ["cpp", "torch"] if device.type == "cpu" and hash_grid_fast.load_extension() else ["torch"]
+    else:
+        backends = [args.backend]
+    results = {}
+    for backend in backends:
+        cfg = HashGridConfig(**{**base.__dict__, "backend": backend})
+        for optim_kind in ("foreach", "fused"):
+            sec, used = time_training(cfg, optim_kind, data, args.steps, args.warmup, device)
+            results[(used, optim_kind)] = sec
+            print(f"  fast  backend={used:<6} Adam {optim_kind:<8}: {sec * 1e3:8.1f} ms/step  "
+                  f"{args.points / sec / 1e6:6.3f} M points/s")
+    ref_sec = None
+    if not args.no_reference:
+        cfg = HashGridConfig(**{**base.__dict__, "backend": "reference"})
+        ref_sec, _ = time_training(cfg, "foreach", data, args.ref_steps, 1, device)
+        print(f"  eager reference    Adam foreach : {ref_sec * 1e3:8.1f} ms/step  {args.points / ref_sec / 1e6:6.3f} M points/s")
+    if not args.no_micro:
+        print("micro-benchmarks:")
+        for line in micro_benchmarks(base, args.points, device):
+            print(line)
+
+    (best_backend, best_opt), best = min(results.items(), key=lambda kv: kv[1])
+    print(f"fastest: backend={best_backend}, Adam {best_opt}")
+    ratio = f" ({ref_sec / best:.1f} x the eager reference)" if ref_sec else ""
+    print(f"train-step throughput: {args.points / best / 1e6:.2f} M points/s{ratio}")
+
+
+if __name__ == "__main__":
+    main()

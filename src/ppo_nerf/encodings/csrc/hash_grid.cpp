@@ -1,0 +1,194 @@
+// CPU fast path of the multi-resolution hash encoding (Instant-NGP), same maths as
+// hash_grid_reference.py: pos = x * N_l, corner = min(floor(pos), N_l - 1), frac = pos - corner,
+// dense index where (N_l+1)^3 <= T, else (x*1 ^ y*2654435761 ^ z*805459861) & (T - 1).
+//
+// Parallelisation: threads own whole levels (level l goes to thread l % n_threads). Levels
+// occupy disjoint rows of the flat table, so the backward scatter-add needs no atomics and
+// no per-thread buffers, and is deterministic. Interleaving spreads the cache-resident dense
+// levels and the cache-missing hashed levels evenly over threads.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+namespace {
+
+constexpr uint64_t kPrime1 = 2654435761ULL;
+constexpr uint64_t kPrime2 = 805459861ULL;
+
+struct Level {
+  int64_t res;
+  int64_t offset;
+  int64_t mask;  // T - 1 for hashed levels
+  bool dense;
+};
+
+std::vector<Level> make_levels(const torch::Tensor& meta) {
+  // meta: (L, 4) int64 [res, offset, hashmap_size, dense]
+  auto m = meta.contiguous().cpu();
+  const int64_t* p = m.data_ptr<int64_t>();
+  std::vector<Level> levels(m.size(0));
+  for (int64_t l = 0; l < m.size(0); ++l) {
+    levels[l] = Level{p[4 * l + 0], p[4 * l + 1], p[4 * l + 2] - 1, p[4 * l + 3] != 0};
+  }
+  return levels;
+}
+
+// Row indices (into the flat table) and trilinear weights of the 8 corners of one point.
+template <typename scalar_t>
+inline void corners(const scalar_t* xp, const Level& lv, int64_t* idx, scalar_t* w) {
+  int64_t c[3];
+  scalar_t f[3];
+  const scalar_t scale = static_cast<scalar_t>(lv.res);
+  for (int a = 0; a < 3; ++a) {
+    scalar_t xa = xp[a];
+    xa = xa < scalar_t(0) ? scalar_t(0) : (xa > scalar_t(1) ? scalar_t(1) : xa);
+    const scalar_t pos = xa * scale;
+    scalar_t fl = std::floor(pos);
+    if (fl > scale - scalar_t(1)) fl = scale - scalar_t(1);
+    c[a] = static_cast<int64_t>(fl);
+    f[a] = pos - fl;
+  }
+  const scalar_t wx[2] = {scalar_t(1) - f[0], f[0]};
+  const scalar_t wy[2] = {scalar_t(1) - f[1], f[1]};
+  const scalar_t wz[2] = {scalar_t(1) - f[2], f[2]};
+  if (lv.dense) {
+    const int64_t s1 = lv.res + 1, s2 = s1 * s1;
+    const int64_t bx = c[0] + lv.offset, by = c[1] * s1, bz = c[2] * s2;
+    for (int k = 0; k < 8; ++k) {
+      const int ix = k & 1, iy = (k >> 1) & 1, iz = (k >> 2) & 1;
+      idx[k] = bx + ix + by + iy * s1 + bz + iz * s2;
+      w[k] = wx[ix] * wy[iy] * wz[iz];
+    }
+  } else {
+    const uint64_t hx[2] = {uint64_t(c[0]), uint64_t(c[0] + 1)};
+    const uint64_t hy[2] = {uint64_t(c[1]) * kPrime1, uint64_t(c[1] + 1) * kPrime1};
+    const uint64_t hz[2] = {uint64_t(c[2]) * kPrime2, uint64_t(c[2] + 1) * kPrime2};
+    const uint64_t mask = uint64_t(lv.mask);
+    for (int k = 0; k < 8; ++k) {
+      const int ix = k & 1, iy = (k >> 1) & 1, iz = (k >> 2) & 1;
+      idx[k] = lv.offset + int64_t((hx[ix] ^ hy[iy] ^ hz[iz]) & mask);
+      w[k] = wx[ix] * wy[iy] * wz[iz];
+    }
+  }
+}
+
+// Runs fn(level) for every level, thread t taking levels t, t + n, t + 2n, ...
+template <typename Fn>
+void for_each_level(int64_t n_levels, const Fn& fn) {
+  const int64_t n_threads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n_levels));
+  at::parallel_for(0, n_threads, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t t = begin; t < end; ++t) {
+      for (int64_t l = t; l < n_levels; l += n_threads) fn(l);
+    }
+  });
+}
+
+template <typename scalar_t, int FT>
+void forward_impl(const scalar_t* x, const scalar_t* table, scalar_t* out, int64_t n, int64_t n_feat,
+                  const std::vector<Level>& levels) {
+  const int64_t n_levels = levels.size();
+  const int64_t F = FT > 0 ? FT : n_feat;
+  for_each_level(n_levels, [&](int64_t l) {
+    const Level lv = levels[l];
+    int64_t idx[8];
+    scalar_t w[8];
+    scalar_t acc[FT > 0 ? FT : 16];
+    for (int64_t i = 0; i < n; ++i) {
+      corners<scalar_t>(x + 3 * i, lv, idx, w);
+      scalar_t* o = out + (i * n_levels + l) * F;
+      if (FT > 0) {
+        for (int f = 0; f < FT; ++f) acc[f] = scalar_t(0);
+        for (int k = 0; k < 8; ++k) {
+          const scalar_t* row = table + idx[k] * FT;
+          for (int f = 0; f < FT; ++f) acc[f] += w[k] * row[f];
+        }
+        for (int f = 0; f < FT; ++f) o[f] = acc[f];
+      } else {
+        for (int64_t f = 0; f < F; ++f) o[f] = scalar_t(0);
+        for (int k = 0; k < 8; ++k) {
+          const scalar_t* row = table + idx[k] * F;
+          for (int64_t f = 0; f < F; ++f) o[f] += w[k] * row[f];
+        }
+      }
+    }
+  });
+}
+
+template <typename scalar_t, int FT>
+void backward_impl(const scalar_t* x, const scalar_t* grad_out, scalar_t* grad_table, int64_t n,
+                   int64_t n_feat, const std::vector<Level>& levels) {
+  const int64_t n_levels = levels.size();
+  const int64_t F = FT > 0 ? FT : n_feat;
+  for_each_level(n_levels, [&](int64_t l) {
+    const Level lv = levels[l];
+    int64_t idx[8];
+    scalar_t w[8];
+    for (int64_t i = 0; i < n; ++i) {
+      corners<scalar_t>(x + 3 * i, lv, idx, w);
+      const scalar_t* g = grad_out + (i * n_levels + l) * F;
+      for (int k = 0; k < 8; ++k) {
+        scalar_t* row = grad_table + idx[k] * F;
+        if (FT > 0) {
+          for (int f = 0; f < FT; ++f) row[f] += w[k] * g[f];
+        } else {
+          for (int64_t f = 0; f < F; ++f) row[f] += w[k] * g[f];
+        }
+      }
+    }
+  });
+}
+
+#define DISPATCH_F(F, SCALAR, FN, ...)              \
+  switch (F) {                                      \
+    case 1: FN<SCALAR, 1>(__VA_ARGS__); break;      \
+    case 2: FN<SCALAR, 2>(__VA_ARGS__); break;      \
+    case 4: FN<SCALAR, 4>(__VA_ARGS__); break;      \
+    case 8: FN<SCALAR, 8>(__VA_ARGS__); break;      \
+    default: FN<SCALAR, 0>(__VA_ARGS__); break;     \
+  }
+
+void check_inputs(const torch::Tensor& x, const torch::Tensor& table) {
+  TORCH_CHECK(x.device().is_cpu() && table.device().is_cpu(), "hash_grid C++ path is CPU only");
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3, "x must be (N, 3)");
+  TORCH_CHECK(table.dim() == 2, "table must be (rows, F)");
+  TORCH_CHECK(x.scalar_type() == table.scalar_type(), "x and table must share a dtype");
+}
+
+}  // namespace
+
+torch::Tensor hash_grid_forward(torch::Tensor x, torch::Tensor table, torch::Tensor meta) {
+  check_inputs(x, table);
+  x = x.contiguous();
+  table = table.contiguous();
+  const auto levels = make_levels(meta);
+  const int64_t n = x.size(0), F = table.size(1), L = levels.size();
+  auto out = torch::empty({n, L * F}, table.options());
+  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hash_grid_forward", [&] {
+    DISPATCH_F(F, scalar_t, forward_impl, x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(),
+               out.data_ptr<scalar_t>(), n, F, levels);
+  });
+  return out;
+}
+
+torch::Tensor hash_grid_backward(torch::Tensor x, torch::Tensor grad_out, torch::Tensor meta, int64_t n_rows,
+                                 int64_t n_feat) {
+  TORCH_CHECK(x.device().is_cpu() && grad_out.device().is_cpu(), "hash_grid C++ path is CPU only");
+  x = x.contiguous();
+  grad_out = grad_out.to(x.scalar_type()).contiguous();
+  const auto levels = make_levels(meta);
+  const int64_t n = x.size(0);
+  auto grad_table = torch::zeros({n_rows, n_feat}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hash_grid_backward", [&] {
+    DISPATCH_F(n_feat, scalar_t, backward_impl, x.data_ptr<scalar_t>(), grad_out.data_ptr<scalar_t>(),
+               grad_table.data_ptr<scalar_t>(), n, n_feat, levels);
+  });
+  return grad_table;
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &hash_grid_forward, "hash grid encode (CPU)");
+  m.def("backward", &hash_grid_backward, "hash grid table gradient (CPU)");
+}

@@ -1,0 +1,239 @@
+"""Fast training path of the hash encoding: one autograd node, one table gradient.
+
+The eager reference gathers the table 8 * L times through autograd, so its backward builds
+128 dense, table-sized gradients and sums them. Here a custom ``torch.autograd.Function``
+does the whole encoding as one op:
+
+- ``torch`` backend (any device): one flat (N, L, 8) index tensor into the flat table, one
+  ``index_select`` gather, weights (N, L, 8); the backward is ONE ``index_add_`` into one
+  zero table gradient.
+- ``cpp`` backend (CPU): a JIT-built C++ extension (``csrc/hash_grid.cpp``) fuses
+  index + weight + gather + interpolate in the forward and recomputes the corners in the
+  backward to scatter-add straight into the gradient; threads own whole levels, so the
+  scatter needs no atomics and is deterministic. Nothing (N, L, 8)-sized is materialised.
+
+Both give the reference's values up to float rounding (see ``hash_grid_reference``).
+The gradient w.r.t. ``x`` is supported on both backends (computed with torch ops in the
+backward, only when ``x`` requires grad).
+
+``load_extension()`` builds the extension once (cached in the default torch extensions
+dir); if no compiler/ninja exists or the build fails it logs a warning and returns None,
+and callers fall back to the torch backend. Importing this module never builds anything.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import threading
+from typing import Any, Iterable
+
+import torch
+
+from .hash_grid_reference import PRIMES, GridLayout
+
+logger = logging.getLogger(__name__)
+
+_EXT: Any = None
+_EXT_TRIED = False
+_EXT_ERROR: str | None = None
+_EXT_LOCK = threading.Lock()
+
+
+def load_extension(verbose: bool = False) -> Any:
+    """The compiled C++ extension, or None where it cannot be built (reason: ``extension_error()``)."""
+    global _EXT, _EXT_TRIED, _EXT_ERROR
+    with _EXT_LOCK:
+        if _EXT_TRIED:
+            return _EXT
+        _EXT_TRIED = True
+        if os.environ.get("PPO_NERF_NO_CPP", "") not in ("", "0"):
+            _EXT_ERROR = "disabled by PPO_NERF_NO_CPP"
+            return None
+        compiler = os.environ.get("CXX", "c++")
+        if shutil.which(compiler) is None:
+            _EXT_ERROR = f"no C++ compiler ({compiler!r} not on PATH)"
+            logger.warning("hash grid: %s; using the torch fast path", _EXT_ERROR)
+            return None
+        try:
+            from torch.utils.cpp_extension import load, verify_ninja_availability
+
+            verify_ninja_availability()
+            source = os.path.join(os.path.dirname(__file__), "csrc", "hash_grid.cpp")
+            flags = ["-O3", "-std=c++17"]
+            if torch.backends.openmp.is_available():
+                flags.append("-fopenmp")
+            _EXT = load(
+                name="ppo_nerf_hash_grid",
+                sources=[source],
+                extra_cflags=flags,
+                extra_ldflags=["-fopenmp"] if "-fopenmp" in flags else [],
+                verbose=verbose,
+            )
+        except Exception as exc:  # a build failure must never break training
+            _EXT = None
+            _EXT_ERROR = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+            logger.warning("hash grid: C++ extension unavailable (%s); using the torch fast path", _EXT_ERROR)
+        return _EXT
+
+
+def extension_error() -> str | None:
+    """Why the C++ extension is unavailable (None if it loaded or was never tried)."""
+    return _EXT_ERROR
+
+
+class LayoutTensors:
+    """Per-level constants of a layout as tensors on one device (cached per device)."""
+
+    def __init__(self, layout: GridLayout, device: torch.device):
+        self.layout = layout
+        L, k = layout.n_levels, layout.n_dense
+        res = torch.tensor(layout.resolutions, dtype=torch.int64)
+        self.res_long = res.to(device)
+        self.offsets = torch.tensor(layout.offsets, dtype=torch.int64, device=device)
+        # per-axis multipliers: dense (1, R+1, (R+1)^2), hashed (primes)
+        mult = torch.empty(L, 3, dtype=torch.int64)
+        for level in range(L):
+            if layout.dense[level]:
+                s = layout.resolutions[level] + 1
+                mult[level] = torch.tensor([1, s, s * s])
+            else:
+                mult[level] = torch.tensor(PRIMES)
+        self.mult = mult.to(device)
+        self.n_dense = k
+        # (L, 4) [res, offset, T, dense] for the C++ extension
+        self.meta = torch.stack(
+            [res, torch.tensor(layout.offsets), torch.full((L,), layout.hashmap_size), torch.tensor(layout.dense).long()],
+            dim=1,
+        ).contiguous()
+        self._res_float: dict[torch.dtype, torch.Tensor] = {}
+
+    def res_float(self, dtype: torch.dtype) -> torch.Tensor:
+        if dtype not in self._res_float:
+            self._res_float[dtype] = self.res_long.to(dtype)
+        return self._res_float[dtype]
+
+
+def _corner_frac(x: torch.Tensor, lt: LayoutTensors) -> tuple[torch.Tensor, torch.Tensor]:
+    """Lower corner (N, L, 3) int64 and fraction (N, L, 3), as in the reference."""
+    res = lt.res_float(x.dtype)[None, :, None]  # (1, L, 1)
+    pos = x.clamp(0.0, 1.0)[:, None, :] * res  # (N, L, 3)
+    corner = torch.minimum(torch.floor(pos), res - 1.0)
+    frac = pos - corner
+    return corner.long(), frac
+
+
+def corner_indices(corner: torch.Tensor, lt: LayoutTensors) -> torch.Tensor:
+    """Flat table rows of the 8 corners, (N, L, 8) int64; corner c has bits (x, y, z)."""
+    axis = torch.stack([corner, corner + 1], dim=2) * lt.mult[None, :, None, :]  # (N, L, 2, 3)
+    ax, ay, az = axis[..., 0], axis[..., 1], axis[..., 2]  # (N, L, 2) each
+    k = lt.n_dense
+    parts = []
+    if k > 0:  # dense levels (a prefix): x + y s + z s^2
+        d = az[:, :k, :, None, None] + ay[:, :k, None, :, None] + ax[:, :k, None, None, :]
+        parts.append(d.reshape(corner.shape[0], k, 8))
+    if k < lt.layout.n_levels:  # hashed levels: xor of prime products, mod T
+        h = az[:, k:, :, None, None] ^ ay[:, k:, None, :, None] ^ ax[:, k:, None, None, :]
+        h = h & (lt.layout.hashmap_size - 1)
+        parts.append(h.reshape(corner.shape[0], -1, 8))
+    idx = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+    return idx + lt.offsets[None, :, None]
+
+
+def corner_weights(frac: torch.Tensor) -> torch.Tensor:
+    """Trilinear weights (N, L, 8), same product order as the reference (x * y * z)."""
+    one = 1.0 - frac
+    wx = torch.stack([one[..., 0], frac[..., 0]], dim=-1)  # (N, L, 2)
+    wy = torch.stack([one[..., 1], frac[..., 1]], dim=-1)
+    wz = torch.stack([one[..., 2], frac[..., 2]], dim=-1)
+    w = wx[:, :, None, None, :] * wy[:, :, None, :, None] * wz[:, :, :, None, None]  # (N, L, 2z, 2y, 2x)
+    return w.reshape(frac.shape[0], frac.shape[1], 8)
+
+
+def _grad_x(x: torch.Tensor, table: torch.Tensor, grad_out: torch.Tensor, lt: LayoutTensors) -> torch.Tensor:
+    """dL/dx (N, 3): sum over levels and corners of (g . feat) * dw/dfrac * N_l (0 outside [0, 1])."""
+    n, L, F = x.shape[0], lt.layout.n_levels, lt.layout.n_features
+    corner, frac = _corner_frac(x, lt)
+    idx = corner_indices(corner, lt)  # (N, L, 8)
+    feats = table.index_select(0, idx.reshape(-1)).view(n, L, 8, F)
+    gf = (feats * grad_out.view(n, L, 1, F)).sum(-1)  # (N, L, 8)
+    one = 1.0 - frac
+    bits = torch.tensor([[(c >> a) & 1 for a in range(3)] for c in range(8)], device=x.device, dtype=torch.bool)
+    grads = []
+    for a in range(3):
+        dw = torch.ones_like(gf)
+        for b in range(3):
+            if b == a:
+                sign = torch.where(bits[:, b], 1.0, -1.0).to(x.dtype)  # (8,)
+                dw = dw * sign
+            else:
+                dw = dw * torch.where(bits[:, b], frac[..., b, None], one[..., b, None])
+        grads.append((gf * dw).sum(-1))  # (N, L)
+    g = torch.stack(grads, dim=-1) * lt.res_float(x.dtype)[None, :, None]  # (N, L, 3)
+    g = g.sum(1)
+    inside = (x >= 0.0) & (x <= 1.0)
+    return torch.where(inside, g, torch.zeros_like(g))
+
+
+class HashGridFunction(torch.autograd.Function):
+    """encode(x, table) -> (N, L*F); ``backend`` is "torch" or "cpp"."""
+
+    @staticmethod
+    def forward(ctx, x, table, lt: LayoutTensors, backend: str):  # type: ignore[override]
+        n, L, F = x.shape[0], lt.layout.n_levels, lt.layout.n_features
+        x = x.to(table.dtype).contiguous()
+        ctx.lt, ctx.backend = lt, backend
+        ctx.n_rows = table.shape[0]
+        if backend == "cpp":
+            out = _EXT.forward(x, table.contiguous(), lt.meta)
+            idx = w = None
+        else:
+            corner, frac = _corner_frac(x, lt)
+            idx = corner_indices(corner, lt).view(-1)  # (N*L*8,)
+            w = corner_weights(frac)  # (N, L, 8)
+            feats = table.index_select(0, idx).view(n, L, 8, F)
+            out = (feats * w[..., None]).sum(2).reshape(n, L * F)
+        ctx.save_for_backward(x, table if ctx.needs_input_grad[0] else None, idx, w)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):  # type: ignore[override]
+        x, table, idx, w = ctx.saved_tensors
+        lt: LayoutTensors = ctx.lt
+        n, L, F = x.shape[0], lt.layout.n_levels, lt.layout.n_features
+        grad_out = grad_out.contiguous()
+        grad_x = grad_table = None
+        if ctx.needs_input_grad[1]:
+            if ctx.backend == "cpp":
+                grad_table = _EXT.backward(x, grad_out, lt.meta, ctx.n_rows, F)
+            else:
+                rows = (w[..., None] * grad_out.view(n, L, 1, F)).view(-1, F)  # (N*L*8, F)
+                grad_table = torch.zeros(ctx.n_rows, F, dtype=grad_out.dtype, device=grad_out.device)
+                grad_table.index_add_(0, idx, rows)
+        if ctx.needs_input_grad[0]:
+            grad_x = _grad_x(x, table, grad_out, lt)
+        return grad_x, grad_table, None, None
+
+
+def fast_encode(x: torch.Tensor, table: torch.Tensor, lt: LayoutTensors, backend: str = "torch") -> torch.Tensor:
+    """Encode ``x`` (N, 3) with ``table`` (rows, F) through the fast autograd Function."""
+    if backend == "cpp" and (_EXT is None or x.device.type != "cpu" or table.device.type != "cpu"):
+        backend = "torch"
+    return HashGridFunction.apply(x, table, lt, backend)
+
+
+def make_optimizer(param_groups: Iterable[Any], lr: float = 1e-2, betas=(0.9, 0.99), **kwargs) -> torch.optim.Adam:
+    """Adam as the trainer builds it, with the fastest step measured on CPU and CUDA.
+
+    ``fused=True`` (one multi-threaded kernel over each tensor) is used where torch supports
+    it for every parameter's device and dtype; otherwise the default (foreach) step.
+    See docs/hash_grid.md for the timings.
+    """
+    groups = list(param_groups)
+    params = [p for g in groups for p in (g["params"] if isinstance(g, dict) else [g])]
+    fused_ok = all(p.dtype in (torch.float32, torch.float64, torch.float16, torch.bfloat16) for p in params)
+    fused_ok = fused_ok and all(p.device.type in ("cpu", "cuda") for p in params)
+    if "fused" not in kwargs and "foreach" not in kwargs and fused_ok:
+        kwargs["fused"] = True
+    return torch.optim.Adam(groups, lr=lr, betas=betas, **kwargs)
