@@ -1,0 +1,194 @@
+"""`ppo-nerf` command line: thin entry points over the library.
+
+Every user mistake (a bad dataset, a corrupt checkpoint, a bad flag) is a PPONeRFError and is
+printed as one line with a non-zero exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+from ppo_nerf.errors import PPONeRFError
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return v
+
+
+def cmd_make_scene(args) -> int:
+    from ppo_nerf.data.scene_generator import make_scene
+
+    n = args.views
+    t = time.perf_counter()
+    out = make_scene(args.output, n_train=n, n_val=max(2, n // 12), n_test=max(4, n // 8),
+                     resolution=args.resolution, seed=args.seed)
+    print(f"wrote a procedural scene ({n} train views, {args.resolution}x{args.resolution}) to {out} "
+          f"in {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def build_train_config(args):
+    from ppo_nerf.configs import preset
+
+    cfg = preset(args.preset)
+    cfg.data = str(args.data)
+    cfg.downscale = args.downscale
+    cfg.seed = args.seed
+    cfg.device = args.device
+    if args.max_steps is not None:
+        cfg.train.max_steps = args.max_steps
+    elif args.max_time is not None:
+        cfg.train.max_steps = 10 ** 9  # the time budget decides
+    if args.max_time is not None:
+        cfg.train.max_time = args.max_time
+    return cfg
+
+
+def cmd_train(args) -> int:
+    from ppo_nerf.training import train
+
+    cfg = build_train_config(args)
+    out = Path(args.output)
+    if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not args.overwrite:
+        raise PPONeRFError(f"{out}: already holds a trained run (pass --overwrite to train over it, or pick "
+                           f"another --output)")
+    train(cfg, out)
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from ppo_nerf.evaluation import evaluate
+
+    evaluate(Path(args.run), Path(args.output), data=args.data, split=args.split, device=args.device,
+             max_views=args.max_views, save_images=not args.no_images, lpips_net=args.lpips_net)
+    return 0
+
+
+def cmd_render(args) -> int:
+    from ppo_nerf.render_video import render
+
+    render(Path(args.run), Path(args.output), device=args.device, c2w=args.c2w, width=args.width,
+           height=args.height, fov_x=args.fovx, n_frames=args.frames, fps=args.fps)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from ppo_nerf.configs import preset
+    from ppo_nerf.data.scene_generator import make_scene
+    from ppo_nerf.evaluation import evaluate
+    from ppo_nerf.render_video import render
+    from ppo_nerf.training import train
+
+    root = Path(args.output)
+    scene = root / "scene"
+    run = root / f"run-{args.preset}"
+    print(f"[1/4] making a procedural scene in {scene}")
+    make_scene(scene, n_train=60, n_val=4, n_test=8, resolution=args.resolution, seed=0)
+    print(f"[2/4] training {args.preset} for {args.max_time:.0f} s on {args.device} -> {run}")
+    cfg = preset(args.preset)
+    cfg.data, cfg.device = str(scene), args.device
+    cfg.train.max_steps, cfg.train.max_time = 10 ** 9, args.max_time
+    train(cfg, run)
+    print("[3/4] evaluating on the test views")
+    report = evaluate(run, run / "eval" / "test.json", device=args.device)
+    print("[4/4] rendering an orbit video")
+    video = render(run, run / "orbit.mp4", device=args.device, n_frames=48)
+    r = report["results"]
+    print("\ndone:")
+    print(f"  scene        {scene}")
+    print(f"  run          {run}   (TensorBoard: tensorboard --logdir {run})")
+    print(f"  metrics      {run / 'eval' / 'test.json'}   PSNR {r['psnr']:.2f} dB, "
+          f"{r['samples_per_ray']:.1f} samples/ray, {r['render_seconds_per_image']:.3f} s/image")
+    print(f"  test renders {run / 'eval' / 'test_images'}")
+    print(f"  video        {video}")
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    from ppo_nerf.configs import PRESETS
+
+    p = argparse.ArgumentParser(prog="ppo-nerf", description="Fast neural view synthesis with a PPO-trained sampler.")
+    sub = p.add_subparsers(dest="command", required=True)
+    device_help = "auto (CUDA where available), cpu or cuda"
+
+    s = sub.add_parser("make-scene", help="render the built-in procedural scene (Blender format)")
+    s.add_argument("--output", required=True, help="folder to write")
+    s.add_argument("--resolution", type=_positive_int, default=64, help="image width = height in pixels")
+    s.add_argument("--views", type=_positive_int, default=60, help="training views (val and test get fewer)")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_make_scene)
+
+    s = sub.add_parser("train", help="train a preset on a dataset")
+    s.add_argument("--data", required=True, help="dataset folder (Blender or instant-ngp transforms)")
+    s.add_argument("--preset", required=True, choices=sorted(PRESETS), help="method")
+    s.add_argument("--downscale", type=_positive_int, default=1, help="integer image downscale")
+    s.add_argument("--max-steps", type=_positive_int, default=None, help="stop after this many steps")
+    s.add_argument("--max-time", type=_positive_float, default=None, help="stop after this many seconds, then save")
+    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
+    s.add_argument("--output", required=True, help="run folder")
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("eval", help="evaluate a run on a split")
+    s.add_argument("--run", required=True, help="run folder")
+    s.add_argument("--data", default=None, help="dataset folder (default: the one trained on)")
+    s.add_argument("--split", default="test")
+    s.add_argument("--max-views", type=_positive_int, default=None, help="evaluate only the first K views")
+    s.add_argument("--lpips-net", default="alex", choices=["alex", "vgg", "squeeze"])
+    s.add_argument("--no-images", action="store_true", help="do not save renders and error maps")
+    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--output", required=True, help="metrics JSON to write")
+    s.set_defaults(func=cmd_eval)
+
+    s = sub.add_parser("render", help="render an orbit video or one image")
+    s.add_argument("--run", required=True, help="run folder")
+    s.add_argument("--output", required=True, help="FILE.mp4 (orbit) or FILE.png (one camera)")
+    s.add_argument("--c2w", default=None, help='camera-to-world, "16 numbers, row-major" (for a .png)')
+    s.add_argument("--width", type=_positive_int, default=None)
+    s.add_argument("--height", type=_positive_int, default=None)
+    s.add_argument("--fovx", type=_positive_float, default=None, help="horizontal field of view in radians")
+    s.add_argument("--frames", type=_positive_int, default=60, help="frames of the orbit video")
+    s.add_argument("--fps", type=_positive_int, default=24)
+    s.add_argument("--device", default="auto", help=device_help)
+    s.set_defaults(func=cmd_render)
+
+    s = sub.add_parser("demo", help="make a scene, train, evaluate and render, end to end")
+    s.add_argument("--output", default="outputs/demo", help="folder for everything the demo writes")
+    s.add_argument("--preset", default="ngp-occ", choices=sorted(PRESETS))
+    s.add_argument("--max-time", type=_positive_float, default=120.0, help="training seconds")
+    s.add_argument("--resolution", type=_positive_int, default=64)
+    s.add_argument("--device", default="auto", help=device_help)
+    s.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except PPONeRFError as e:
+        print(f"ppo-nerf {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ppo-nerf {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,166 @@
+"""Dataclass configs (a docstring per field) and the named presets.
+
+A run's whole config is saved as plain JSON (``RUN/config.json``) and read back with
+``config_from_dict``; nothing is pickled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from ppo_nerf.encodings.hash_grid import HashGridConfig
+from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.fields.nerf import NeRFFieldConfig
+from ppo_nerf.fields.ngp import NGPFieldConfig
+from ppo_nerf.samplers.hierarchical import HierarchicalSamplerConfig
+from ppo_nerf.samplers.occupancy import OccupancyGridConfig
+from ppo_nerf.samplers.uniform import UniformSamplerConfig
+
+
+@dataclass
+class SamplerConfig:
+    kind: str = "occupancy"
+    """Which sampler: "uniform", "occupancy", "hierarchical" (original NeRF) or "ppo"."""
+    uniform: UniformSamplerConfig = field(default_factory=UniformSamplerConfig)
+    """Settings of the uniform sampler."""
+    occupancy: OccupancyGridConfig = field(default_factory=OccupancyGridConfig)
+    """Settings of the occupancy-grid sampler."""
+    hierarchical: HierarchicalSamplerConfig = field(default_factory=HierarchicalSamplerConfig)
+    """Settings of the original NeRF's coarse-to-fine sampler."""
+    ppo: dict = field(default_factory=dict)
+    """Settings of the PPO sampler (its own dataclass, stored as a plain dict)."""
+
+
+@dataclass
+class ModelConfig:
+    field_type: str = "ngp"
+    """Scene representation: "ngp" (hash grid + tiny MLPs) or "nerf" (positional encoding + 8x256 MLP)."""
+    ngp: NGPFieldConfig = field(default_factory=NGPFieldConfig)
+    """Settings of the hash-grid field."""
+    nerf: NeRFFieldConfig = field(default_factory=NeRFFieldConfig)
+    """Settings of the original NeRF field (used for both its coarse and fine networks)."""
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    """How intervals along each ray are chosen."""
+    auto_max_resolution: bool = True
+    """Set the hash grid's N_max from the scene (image resolution and camera distance)."""
+
+
+@dataclass
+class TrainConfig:
+    max_steps: int = 20000
+    """Stop after this many optimisation steps."""
+    max_time: Optional[float] = None
+    """Stop after this many wall-clock seconds (training, grid updates and validation included), then save."""
+    lr: float = 1e-2
+    """Adam learning rate of the hash tables and MLPs (Instant-NGP: 1e-2)."""
+    lr_final_factor: float = 0.03
+    """The learning rate decays exponentially to lr * this factor over the run's step or time budget."""
+    adam_eps: float = 1e-15
+    """Adam epsilon (1e-15 as in Instant-NGP: hash entries get rare, tiny gradients)."""
+    adam_betas: tuple = (0.9, 0.99)
+    """Adam betas."""
+    weight_decay_mlp: float = 1e-6
+    """L2 weight decay on the MLPs only (never on the hash tables)."""
+    target_samples_per_step: int = 1 << 16
+    """The ray batch is resized every step so that the field sees about this many samples."""
+    initial_rays: int = 1024
+    """Rays in the first batch."""
+    min_rays: int = 256
+    """Smallest ray batch."""
+    max_rays: int = 1 << 14
+    """Largest ray batch."""
+    random_background: bool = True
+    """Composite training images on a random colour per ray, so the field must learn empty space
+    as transparent (evaluation always uses the dataset's background, white for synthetic scenes)."""
+    log_every: int = 50
+    """Steps between TensorBoard scalars and progress-bar refreshes."""
+    val_every_seconds: float = 30.0
+    """Wall-clock seconds between renders of one validation view (PSNR against time)."""
+    checkpoint_every: int = 2000
+    """Steps between checkpoints (the final step is always saved)."""
+    keep_checkpoints: int = 2
+    """Older checkpoints beyond this many are deleted."""
+    render_chunk: int = 4096
+    """Rays per chunk when rendering whole images."""
+
+
+@dataclass
+class RunConfig:
+    method: str = "ngp-occ"
+    """The preset this run started from."""
+    data: str = ""
+    """Dataset folder."""
+    downscale: int = 1
+    """Integer image downscale factor applied to the dataset."""
+    seed: int = 0
+    """Random seed of torch (rays, jitter, initialisation)."""
+    device: str = "auto"
+    """auto (CUDA where available), cpu or cuda."""
+    background: tuple = (1.0, 1.0, 1.0)
+    """Background colour images are composited on for evaluation (white on synthetic scenes)."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Field and sampler."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Optimisation."""
+
+
+def _ngp_occ() -> RunConfig:
+    return RunConfig(method="ngp-occ", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="occupancy")))
+
+
+def _ngp_uniform() -> RunConfig:
+    return RunConfig(method="ngp-uniform", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="uniform")))
+
+
+def _nerf() -> RunConfig:
+    # Mildenhall et al.: Adam 5e-4 decaying to 5e-5, 4096 rays of 64 + 128 samples (fewer on a CPU:
+    # the batch follows the samples-per-step target like every preset).
+    return RunConfig(
+        method="nerf",
+        model=ModelConfig(field_type="nerf", sampler=SamplerConfig(kind="hierarchical")),
+        train=TrainConfig(lr=5e-4, lr_final_factor=0.1, adam_eps=1e-7, adam_betas=(0.9, 0.999),
+                          weight_decay_mlp=0.0, target_samples_per_step=1 << 15, initial_rays=128,
+                          min_rays=64, max_rays=4096, checkpoint_every=5000),
+    )
+
+
+PRESETS = {"ngp-occ": _ngp_occ, "ngp-uniform": _ngp_uniform, "nerf": _nerf}
+
+
+def register_preset(name: str, factory) -> None:
+    """Later modules (the PPO sampler) add their presets here."""
+    PRESETS[name] = factory
+
+
+def preset(name: str) -> RunConfig:
+    if name not in PRESETS:
+        raise PPONeRFError(f"unknown preset {name!r}; choose one of {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]()
+
+
+def config_to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(cls: type, data: dict) -> Any:
+    """Rebuild a (nested) dataclass from plain JSON data; unknown keys are an error."""
+    if not isinstance(data, dict):
+        raise PPONeRFError(f"expected an object for {cls.__name__}, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise PPONeRFError(f"unknown {cls.__name__} keys: {', '.join(sorted(unknown))}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = config_from_dict(hint, value)
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)

@@ -1,0 +1,67 @@
+"""The original NeRF MLP (Mildenhall et al. 2020): positional encoding, 8x256 with a skip at layer 5."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ppo_nerf.encodings.frequency import frequency_encode
+
+
+@dataclass
+class NeRFFieldConfig:
+    pos_freqs: int = 10
+    """Positional-encoding frequencies L of the position (the paper's L=10)."""
+    dir_freqs: int = 4
+    """Positional-encoding frequencies of the viewing direction (L=4)."""
+    width: int = 256
+    """Hidden width of the trunk."""
+    depth: int = 8
+    """Hidden layers of the trunk."""
+    skip_layer: int = 4
+    """0-based index of the layer whose input is re-concatenated with the encoded position
+    (the fifth layer, as in the paper)."""
+
+
+class NeRFField(nn.Module):
+    def __init__(self, cfg: NeRFFieldConfig, aabb: torch.Tensor):
+        super().__init__()
+        self.cfg = cfg
+        self.register_buffer("aabb", aabb.clone().float())
+        pos_dim = 3 * (1 + 2 * cfg.pos_freqs)
+        dir_dim = 3 * (1 + 2 * cfg.dir_freqs)
+        layers = []
+        d = pos_dim
+        for i in range(cfg.depth):
+            if i == cfg.skip_layer:
+                d += pos_dim
+            layers.append(nn.Linear(d, cfg.width))
+            d = cfg.width
+        self.trunk = nn.ModuleList(layers)
+        self.sigma_head = nn.Linear(cfg.width, 1)
+        self.feature = nn.Linear(cfg.width, cfg.width)
+        self.rgb_head = nn.Sequential(nn.Linear(cfg.width + dir_dim, cfg.width // 2), nn.ReLU(inplace=True),
+                                      nn.Linear(cfg.width // 2, 3))
+
+    def _trunk(self, x: torch.Tensor) -> torch.Tensor:
+        # Normalise the box to [-1, 1]^3 so the encoding's frequencies mean the same on any scene.
+        centre = 0.5 * (self.aabb[0] + self.aabb[1])
+        half = 0.5 * (self.aabb[1] - self.aabb[0]).max()
+        enc = frequency_encode((x - centre) / half, self.cfg.pos_freqs)
+        h = enc
+        for i, layer in enumerate(self.trunk):
+            if i == self.cfg.skip_layer:
+                h = torch.cat([h, enc], -1)
+            h = torch.relu(layer(h))
+        return h
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(self.sigma_head(self._trunk(x))[:, 0])
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self._trunk(x)
+        sigma = torch.relu(self.sigma_head(h)[:, 0])
+        rgb = torch.sigmoid(self.rgb_head(torch.cat([self.feature(h), frequency_encode(d, self.cfg.dir_freqs)], -1)))
+        return sigma, rgb

@@ -1,0 +1,76 @@
+"""Instant-NGP field: hash encoding -> density MLP; SH(direction) + geometry features -> colour MLP."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding
+from ppo_nerf.encodings.spherical_harmonics import sh_encode
+from ppo_nerf.fields.activations import trunc_exp
+
+
+@dataclass
+class NGPFieldConfig:
+    grid: HashGridConfig = field(default_factory=HashGridConfig)
+    """The multi-resolution hash encoding (L, F, T, N_min, N_max)."""
+    hidden_dim: int = 64
+    """Width of the density MLP's single hidden layer and of the colour MLP's two."""
+    geo_feat_dim: int = 15
+    """Features passed from the density MLP to the colour MLP besides density."""
+    sh_degree: int = 4
+    """Spherical-harmonics degree of the direction encoding (degree 4 = 16 coefficients)."""
+    density_bias: float = -1.0
+    """Added to the density pre-activation before exp, so a fresh field starts nearly empty."""
+
+
+def mlp(in_dim: int, hidden: int, n_hidden: int, out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = in_dim
+    for _ in range(n_hidden):
+        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]
+        d = hidden
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+class NGPField(nn.Module):
+    def __init__(self, cfg: NGPFieldConfig, aabb: torch.Tensor):
+        super().__init__()
+        self.cfg = cfg
+        self.register_buffer("aabb", aabb.clone().float())
+        self.encoding = HashGridEncoding(cfg.grid)
+        self.density_mlp = mlp(self.encoding.out_dim, cfg.hidden_dim, 1, 1 + cfg.geo_feat_dim)
+        self.color_mlp = mlp(cfg.sh_degree ** 2 + cfg.geo_feat_dim, cfg.hidden_dim, 2, 3)
+
+    def grid_parameters(self):
+        return list(self.encoding.parameters())
+
+    def mlp_parameters(self):
+        return list(self.density_mlp.parameters()) + list(self.color_mlp.parameters())
+
+    def _geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        u = ((x - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)  # (N, 3) in [0,1]^3
+        h = self.density_mlp(self.encoding(u))  # (N, 1 + geo)
+        sigma = trunc_exp(h[:, 0] + self.cfg.density_bias)
+        return sigma, h[:, 1:]
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        """Density at world points (N, 3) -> (N,)."""
+        return self._geometry(x)[0]
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (N, 3) world points, d: (N, 3) unit directions -> sigma (N,), rgb (N, 3)."""
+        sigma, geo = self._geometry(x)
+        rgb = torch.sigmoid(self.color_mlp(torch.cat([sh_encode(d, self.cfg.sh_degree), geo], -1)))
+        return sigma, rgb
+
+
+def max_resolution_from_scene(aabb: torch.Tensor, focal: float, camera_distance: float,
+                              lo: int = 64, hi: int = 4096) -> int:
+    """N_max where the finest level's cell is half a pixel's footprint at the scene centre (Nyquist)."""
+    side = float((aabb[1] - aabb[0]).max())
+    footprint = camera_distance / max(focal, 1e-6)  # world units per pixel at the centre
+    return int(min(max(2.0 * side / footprint, lo), hi))

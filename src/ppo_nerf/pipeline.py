@@ -1,0 +1,121 @@
+"""Build a model from a config; save and load runs (config.json + checkpoints)."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from ppo_nerf.configs import RunConfig, config_from_dict, config_to_dict
+from ppo_nerf.errors import CheckpointError, PPONeRFError
+from ppo_nerf.fields.nerf import NeRFField
+from ppo_nerf.fields.ngp import NGPField
+from ppo_nerf.models import Model, NGPModel, VanillaNeRFModel
+from ppo_nerf.samplers.hierarchical import HierarchicalSampler
+from ppo_nerf.samplers.occupancy import OccupancyGridSampler
+from ppo_nerf.samplers.uniform import UniformSampler
+
+SAMPLER_BUILDERS = {}  # kind -> callable(cfg: RunConfig, aabb) -> Sampler; extended by later modules
+
+
+def register_sampler(kind: str, builder) -> None:
+    SAMPLER_BUILDERS[kind] = builder
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise PPONeRFError(f"--device {name}: CUDA is not available on this machine (try --device cpu)")
+    if name not in ("cpu",) and not name.startswith("cuda"):
+        raise PPONeRFError(f"--device {name!r}: expected auto, cpu or cuda")
+    return torch.device(name)
+
+
+def build_model(cfg: RunConfig, aabb: torch.Tensor) -> Model:
+    m = cfg.model
+    kind = m.sampler.kind
+    if m.field_type == "nerf":
+        if kind != "hierarchical":
+            raise PPONeRFError(f"the nerf field needs the hierarchical sampler, not {kind!r}")
+        return VanillaNeRFModel(NeRFField(m.nerf, aabb), NeRFField(m.nerf, aabb), HierarchicalSampler(m.sampler.hierarchical))
+    if m.field_type != "ngp":
+        raise PPONeRFError(f"unknown field {m.field_type!r}: expected ngp or nerf")
+    field = NGPField(m.ngp, aabb)
+    if kind == "uniform":
+        sampler = UniformSampler(m.sampler.uniform)
+    elif kind == "occupancy":
+        sampler = OccupancyGridSampler(m.sampler.occupancy, aabb)
+    elif kind in SAMPLER_BUILDERS:
+        sampler = SAMPLER_BUILDERS[kind](cfg, aabb)
+    else:
+        raise PPONeRFError(f"unknown sampler {kind!r}")
+    return NGPModel(field, sampler)
+
+
+def checkpoint_path(run_dir: Path, step: int) -> Path:
+    return Path(run_dir) / "checkpoints" / f"step-{step:09d}.ckpt"
+
+
+def save_checkpoint(run_dir: Path, model: Model, step: int, aabb: torch.Tensor, keep: int = 2) -> Path:
+    """Tensors and plain types only (loads with weights_only=True); written atomically."""
+    path = checkpoint_path(run_dir, step)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {"step": step, "aabb": aabb.cpu(), "model": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+    for old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
+        old.unlink(missing_ok=True)
+    return path
+
+
+def list_checkpoints(run_dir: Path) -> list[Path]:
+    d = Path(run_dir) / "checkpoints"
+    if not d.is_dir():
+        return []
+    return sorted(p for p in d.glob("step-*.ckpt") if re.fullmatch(r"step-\d+\.ckpt", p.name))
+
+
+def save_config(run_dir: Path, cfg: RunConfig) -> None:
+    Path(run_dir).mkdir(parents=True, exist_ok=True)
+    (Path(run_dir) / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+
+
+def load_config(run_dir: Path) -> RunConfig:
+    path = Path(run_dir) / "config.json"
+    if not Path(run_dir).is_dir():
+        raise CheckpointError(f"{run_dir}: run folder not found")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing (is {run_dir} a run folder made by `ppo-nerf train`?)")
+    try:
+        data = json.loads(path.read_text())
+        return config_from_dict(RunConfig, data)
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    except (PPONeRFError, TypeError) as e:
+        raise CheckpointError(f"{path}: not a valid run config: {e}") from None
+
+
+def load_run(run_dir: Path, device: torch.device, checkpoint: Optional[Path] = None) -> tuple[RunConfig, Model, int, Path]:
+    """Config, model with its weights on `device` (eval mode), step, checkpoint path."""
+    cfg = load_config(run_dir)
+    ckpts = list_checkpoints(run_dir)
+    path = Path(checkpoint) if checkpoint else (ckpts[-1] if ckpts else None)
+    if path is None:
+        raise CheckpointError(f"{Path(run_dir) / 'checkpoints'}: no checkpoint found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        aabb = state["aabb"]
+        model = build_model(cfg, aabb)
+        model.load_state_dict(state["model"])
+        step = int(state["step"])
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: checkpoint not found") from None
+    except Exception as e:  # a truncated or foreign file: say which and why, in one line
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path}: corrupt or incompatible checkpoint ({msg})") from None
+    return cfg, model.to(device).eval(), step, path

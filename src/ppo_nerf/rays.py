@@ -1,0 +1,71 @@
+"""Ray bundles and packed ray samples: the vocabulary shared by samplers, fields and the renderer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class RayBundle:
+    """A batch of camera rays, each clipped to its segment inside the scene box."""
+
+    origins: torch.Tensor  # (R, 3)
+    directions: torch.Tensor  # (R, 3) unit length
+    near: torch.Tensor  # (R,) entry distance into the scene box (0 where the camera is inside it)
+    far: torch.Tensor  # (R,) exit distance; far <= near where the ray misses the box
+
+    def __len__(self) -> int:
+        return self.origins.shape[0]
+
+    def __getitem__(self, index) -> "RayBundle":
+        return RayBundle(self.origins[index], self.directions[index], self.near[index], self.far[index])
+
+
+@dataclass
+class RaySamples:
+    """Packed samples: all rays' intervals concatenated, sorted by ray, then by distance.
+
+    ``extras`` carries sampler-specific tensors (for example the PPO sampler's bin indices).
+    """
+
+    ray_indices: torch.Tensor  # (S,) long, which ray each sample belongs to
+    t_starts: torch.Tensor  # (S,)
+    t_ends: torch.Tensor  # (S,)
+    n_rays: int
+    extras: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return self.ray_indices.shape[0]
+
+    def positions(self, rays: RayBundle) -> torch.Tensor:
+        """Interval midpoints in world space, (S, 3)."""
+        t_mid = 0.5 * (self.t_starts + self.t_ends)
+        return rays.origins[self.ray_indices] + rays.directions[self.ray_indices] * t_mid[:, None]
+
+    def select(self, keep: torch.Tensor) -> "RaySamples":
+        """The subset given by a boolean mask (S,), packing order kept."""
+        extras = {k: v[keep] for k, v in self.extras.items()}
+        return RaySamples(self.ray_indices[keep], self.t_starts[keep], self.t_ends[keep], self.n_rays, extras)
+
+
+def intersect_aabb(origins: torch.Tensor, directions: torch.Tensor, aabb: torch.Tensor,
+                   min_near: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Slab test of rays against an axis-aligned box.
+
+    origins, directions: (R, 3); aabb: (2, 3) min/max corners. Returns near, far (R,); far <= near on a miss.
+    """
+    inv = 1.0 / torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
+    t0 = (aabb[0] - origins) * inv
+    t1 = (aabb[1] - origins) * inv
+    near = torch.minimum(t0, t1).amax(dim=-1).clamp_min(min_near)
+    far = torch.maximum(t0, t1).amin(dim=-1)
+    far = torch.maximum(far, near)  # a miss becomes an empty segment
+    return near, far
+
+
+def make_ray_bundle(origins: torch.Tensor, directions: torch.Tensor, aabb: torch.Tensor,
+                    min_near: float = 0.0) -> RayBundle:
+    near, far = intersect_aabb(origins, directions, aabb.to(origins), min_near)
+    return RayBundle(origins, directions, near, far)

@@ -1,0 +1,112 @@
+"""Instant-NGP occupancy grid sampling (Mueller et al. 2022, Sec. 4; nerfacc's OccGridEstimator).
+
+A 128^3 grid over the scene box holds an EMA of each cell's opacity; uniform intervals whose
+midpoints fall in empty cells are skipped, and a ray stops once its transmittance drops
+below 1e-4 (early ray termination).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from ppo_nerf.rays import RayBundle, RaySamples
+from ppo_nerf.rendering import render_weights
+from ppo_nerf.samplers.base import DensityFn, Sampler
+from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+
+
+@dataclass
+class OccupancyGridConfig:
+    resolution: int = 128
+    """Cells per side of the grid over the scene box."""
+    n_bins: int = 192
+    """Uniform candidate intervals per ray before the grid's culling."""
+    ema_decay: float = 0.95
+    """Each update multiplies every cell's opacity by this before taking the max with new samples."""
+    threshold: float = 0.01
+    """A cell is occupied where its opacity exceeds min(threshold, mean opacity)."""
+    update_every: int = 16
+    """Training steps between grid updates."""
+    warmup_steps: int = 256
+    """Before this step every cell is re-evaluated at each update; afterwards a quarter at random
+    and a quarter of the occupied ones, as in Instant-NGP."""
+    early_termination: float = 1e-4
+    """Drop samples once the transmittance in front of them falls below this (0 disables)."""
+    chunk: int = 1 << 18
+    """Points per density evaluation when updating the grid (bounds memory)."""
+
+
+class OccupancyGridSampler(Sampler):
+    def __init__(self, cfg: OccupancyGridConfig, aabb: torch.Tensor):
+        super().__init__()
+        self.cfg = cfg
+        r = cfg.resolution
+        self.register_buffer("aabb", aabb.clone().float())
+        self.register_buffer("occs", torch.zeros(r ** 3))  # (r^3,) EMA of opacity per cell
+        # Everything starts occupied so that the first steps see the whole box.
+        self.register_buffer("binary", torch.ones(r ** 3, dtype=torch.bool))
+
+    @property
+    def step_size(self) -> float:
+        """Typical interval length: the box diagonal over the number of bins."""
+        return float((self.aabb[1] - self.aabb[0]).norm()) / self.cfg.n_bins
+
+    def cell_index(self, x: torch.Tensor) -> torch.Tensor:
+        """Flat cell index of world points (N, 3) -> (N,) long; points outside are clamped."""
+        r = self.cfg.resolution
+        u = (x - self.aabb[0]) / (self.aabb[1] - self.aabb[0])
+        ijk = (u * r).long().clamp(0, r - 1)
+        return (ijk[:, 0] * r + ijk[:, 1]) * r + ijk[:, 2]
+
+    def occupied(self, x: torch.Tensor) -> torch.Tensor:
+        return self.binary[self.cell_index(x)]
+
+    @torch.no_grad()
+    def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
+        starts, ends = uniform_bins(rays, self.cfg.n_bins, self.training)
+        t_mid = 0.5 * (starts + ends)  # (R, K)
+        pts = rays.origins[:, None, :] + rays.directions[:, None, :] * t_mid[..., None]  # (R, K, 3)
+        keep = self.occupied(pts.reshape(-1, 3)).view_as(starts)
+        samples = pack_dense(starts, ends, keep)
+        if density_fn is not None and self.cfg.early_termination > 0 and len(samples) > 0:
+            sigmas = density_fn(samples.positions(rays))
+            _, trans, _ = render_weights(samples, sigmas)
+            samples = samples.select(trans >= self.cfg.early_termination)
+        return samples
+
+    def _cell_centres_jittered(self, idx: torch.Tensor) -> torch.Tensor:
+        r = self.cfg.resolution
+        ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], -1).float()
+        u = (ijk + torch.rand_like(ijk)) / r
+        return self.aabb[0] + u * (self.aabb[1] - self.aabb[0])
+
+    @torch.no_grad()
+    def refresh(self, density_fn: DensityFn, all_cells: bool) -> None:
+        """One EMA update of the grid from fresh density samples."""
+        n = self.cfg.resolution ** 3
+        dev = self.occs.device
+        if all_cells:
+            idx = torch.arange(n, device=dev)
+        else:
+            uniform = torch.randint(0, n, (n // 4,), device=dev)
+            occupied = self.binary.nonzero(as_tuple=True)[0]
+            if len(occupied) > 0:
+                occupied = occupied[torch.randint(0, len(occupied), (n // 4,), device=dev)]
+            idx = torch.cat([uniform, occupied])
+        new = torch.empty(len(idx), device=dev)
+        for i in range(0, len(idx), self.cfg.chunk):
+            x = self._cell_centres_jittered(idx[i:i + self.cfg.chunk])
+            new[i:i + self.cfg.chunk] = 1.0 - torch.exp(-density_fn(x) * self.step_size)
+        self.occs.mul_(self.cfg.ema_decay)
+        self.occs.scatter_reduce_(0, idx, new, reduce="amax")
+        thre = min(self.cfg.threshold, float(self.occs.mean()))
+        self.binary.copy_(self.occs > thre)
+
+    def update(self, step: int, density_fn: Optional[DensityFn] = None, **kwargs) -> dict[str, float]:
+        if density_fn is None or step % self.cfg.update_every != 0:
+            return {}
+        self.refresh(density_fn, all_cells=step < self.cfg.warmup_steps)
+        return {"sampler/occupied_fraction": float(self.binary.float().mean())}

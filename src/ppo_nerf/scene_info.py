@@ -1,0 +1,48 @@
+"""What a run remembers about its scene besides weights: image size, intrinsics, camera orbit.
+
+Written to ``RUN/scene.json`` at training time so rendering and export need not reopen the dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from ppo_nerf.data.dataset import SceneDataset
+from ppo_nerf.errors import CheckpointError
+
+
+def scene_info(data: SceneDataset) -> dict:
+    cams = data.cameras
+    centre = 0.5 * (data.aabb[0] + data.aabb[1])
+    pos = cams.c2w[:, :3, 3] - centre  # (N, 3)
+    dist = pos.norm(dim=-1)
+    elevation = torch.rad2deg(torch.asin((pos[:, 2] / dist.clamp_min(1e-9)).clamp(-1, 1)))
+    focal = float(cams.fx.median())
+    return {
+        "width": cams.width,
+        "height": cams.height,
+        "focal": focal,
+        "fov_x": 2.0 * math.atan(0.5 * cams.width / focal),
+        "camera_distance": float(dist.median()),
+        "elevation_deg": float(elevation.median()),
+        "aabb": data.aabb.tolist(),
+        "first_c2w": cams.c2w[0].tolist(),
+    }
+
+
+def write_scene_info(run_dir: Path, data: SceneDataset) -> None:
+    (Path(run_dir) / "scene.json").write_text(json.dumps(scene_info(data), indent=2) + "\n")
+
+
+def read_scene_info(run_dir: Path) -> dict:
+    path = Path(run_dir) / "scene.json"
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing (the run was not made by `ppo-nerf train`?)") from None
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
