@@ -146,10 +146,10 @@ def generate_rays(
             xy = undistort(torch.stack([x, y], dim=-1), dist)
             x, y = xy[:, 0], xy[:, 1]
     dirs_cam = torch.stack([x, -y, -torch.ones_like(x)], dim=-1)  # (R, 3) OpenGL camera frame
-    c2w = cameras.c2w[cam_idx].to(torch.float32)  # (R, 4, 4)
-    dirs = torch.einsum("rij,rj->ri", c2w[:, :3, :3], dirs_cam)
+    c2w = cameras.c2w[:, :3, :].to(torch.float32)  # (N, 3, 4)
+    dirs = (c2w[cam_idx, :, :3] @ dirs_cam[:, :, None])[:, :, 0]  # (R, 3)
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)
-    origins = c2w[:, :3, 3].contiguous()
+    origins = c2w[cam_idx, :, 3]  # (R, 3)
     return origins, dirs
 
 

@@ -41,7 +41,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         else:
             import imageio.v3 as iio
 
-            raw = np.asarray(iio.imread(path))
+            raw = np.asarray(iio.imread(path, plugin="pillow"))
     except DatasetError:
         raise
     except Exception as e:  # noqa: BLE001 - any decoder failure is a bad input file

@@ -63,7 +63,8 @@ def parse_instant_ngp(folder: Path, split: str) -> ParsedSplit:
             return parse_number(data[key], f"'{key}'", json_path)
         return None
 
-    aabb_scale = value({}, -1, "aabb_scale") or 1.0
+    aabb_scale = value({}, -1, "aabb_scale")
+    aabb_scale = 1.0 if aabb_scale is None else aabb_scale
     if aabb_scale <= 0:
         raise DatasetError(f"{json_path}: 'aabb_scale' must be positive, got {aabb_scale}")
     half = 1.5 * aabb_scale

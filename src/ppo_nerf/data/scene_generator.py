@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ppo_nerf.data.cameras import Cameras, camera_rays, focal_from_fov, look_at
+from ppo_nerf.data.cameras import focal_from_fov, look_at
 from ppo_nerf.data.images import downscale_area, write_png
 
 CAMERA_ANGLE_X = 0.6911112070083618  # same field of view as NeRF-synthetic
@@ -185,11 +185,14 @@ def render_view(c2w: torch.Tensor, resolution: int, fov_x: float = CAMERA_ANGLE_
     s = SUPERSAMPLE
     res = resolution * s
     f = focal_from_fov(res, fov_x)
-    one = torch.ones(1)
-    cams = Cameras(c2w=c2w[None].float(), fx=one * f, fy=one * f, cx=one * res / 2, cy=one * res / 2,
-                   width=res, height=res)
-    o, d = camera_rays(cams, 0)
-    rgba, depth = _shade(o.double().numpy(), d.double().numpy())
+    # Pixel-centre rays as in cameras.generate_rays, in numpy (tiny torch ops are slow on busy CPUs).
+    m = c2w.double().numpy()
+    jj, ii = np.meshgrid(np.arange(res) + 0.5, np.arange(res) + 0.5)  # columns, rows
+    dirs_cam = np.stack([(jj - res / 2) / f, -(ii - res / 2) / f, -np.ones_like(jj)], -1).reshape(-1, 3)
+    d = dirs_cam @ m[:3, :3].T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.broadcast_to(m[:3, 3], d.shape)
+    rgba, depth = _shade(o, d)
     rgba = downscale_area(rgba.reshape(res, res, 4).astype(np.float32), s)
     covered = np.isfinite(depth).reshape(resolution, s, resolution, s)
     dsum = np.where(np.isfinite(depth), depth, 0.0).reshape(resolution, s, resolution, s).sum(axis=(1, 3))
@@ -221,6 +224,8 @@ def make_scene(
     ``resolution`` is the image width and height in pixels. Views for train, val and test
     are drawn in that order from one generator seeded with ``seed`` (different poses per
     split). See the module docstring for the files written and the depth-map format.
+    The CLI's ``--views N`` maps to ``n_train=N`` (val and test keep their defaults),
+    ``--resolution`` to ``resolution`` and ``--seed`` to ``seed``.
     """
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
