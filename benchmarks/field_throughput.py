@@ -16,12 +16,18 @@ The last line is ``train-step throughput: X M points/s (Y x the eager reference)
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import torch
+# Large tensors (table gradients, Adam moments) are re-allocated every step; without
+# transparent huge pages the page faults alone cost ~50 ms per step on CPU. torch reads this
+# flag once, at import; pass THP_MEM_ALLOC_ENABLE=0 to measure without it.
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
+
+import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))  # run from a checkout without install
 
@@ -190,7 +196,8 @@ def main(argv=None) -> None:
         ext_note = f"built/loaded in {time.perf_counter() - t0:.1f} s" if ext else f"unavailable: {hash_grid_fast.extension_error()}"
     else:
         ext_note = "CPU only, not used on CUDA"
-    print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
+          f"THP_MEM_ALLOC_ENABLE={os.environ.get('THP_MEM_ALLOC_ENABLE')}")
     print(f"hash grid L={base.n_levels} F={base.n_features_per_level} T=2^{base.log2_hashmap_size} "
           f"N_min={base.base_resolution} N_max={base.max_resolution}; {args.points} points/step; "
           f"median of {args.steps} steps (reference {args.ref_steps}) after {args.warmup} warm-up")

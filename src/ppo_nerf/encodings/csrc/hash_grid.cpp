@@ -86,6 +86,10 @@ void for_each_level(int64_t n_levels, const Fn& fn) {
   });
 }
 
+// Software pipelining: the corners of point i + kAhead are computed (and their table rows
+// prefetched) while point i is interpolated, hiding the latency of the random row accesses.
+constexpr int64_t kAhead = 16;  // ring size == prefetch distance (power of two)
+
 template <typename scalar_t, int FT>
 void forward_impl(const scalar_t* x, const scalar_t* table, scalar_t* out, int64_t n, int64_t n_feat,
                   const std::vector<Level>& levels) {
@@ -93,26 +97,33 @@ void forward_impl(const scalar_t* x, const scalar_t* table, scalar_t* out, int64
   const int64_t F = FT > 0 ? FT : n_feat;
   for_each_level(n_levels, [&](int64_t l) {
     const Level lv = levels[l];
-    int64_t idx[8];
-    scalar_t w[8];
-    scalar_t acc[FT > 0 ? FT : 16];
+    int64_t idx[kAhead][8];
+    scalar_t w[kAhead][8];
+    auto stage = [&](int64_t j) {
+      const int64_t s = j & (kAhead - 1);
+      corners<scalar_t>(x + 3 * j, lv, idx[s], w[s]);
+      for (int k = 0; k < 8; ++k) __builtin_prefetch(table + idx[s][k] * F, 0, 1);
+    };
+    for (int64_t j = 0; j < std::min(n, kAhead); ++j) stage(j);
     for (int64_t i = 0; i < n; ++i) {
-      corners<scalar_t>(x + 3 * i, lv, idx, w);
+      const int64_t s = i & (kAhead - 1);
       scalar_t* o = out + (i * n_levels + l) * F;
       if (FT > 0) {
+        scalar_t acc[FT > 0 ? FT : 1];
         for (int f = 0; f < FT; ++f) acc[f] = scalar_t(0);
         for (int k = 0; k < 8; ++k) {
-          const scalar_t* row = table + idx[k] * FT;
-          for (int f = 0; f < FT; ++f) acc[f] += w[k] * row[f];
+          const scalar_t* row = table + idx[s][k] * FT;
+          for (int f = 0; f < FT; ++f) acc[f] += w[s][k] * row[f];
         }
         for (int f = 0; f < FT; ++f) o[f] = acc[f];
       } else {
         for (int64_t f = 0; f < F; ++f) o[f] = scalar_t(0);
         for (int k = 0; k < 8; ++k) {
-          const scalar_t* row = table + idx[k] * F;
-          for (int64_t f = 0; f < F; ++f) o[f] += w[k] * row[f];
+          const scalar_t* row = table + idx[s][k] * F;
+          for (int64_t f = 0; f < F; ++f) o[f] += w[s][k] * row[f];
         }
       }
+      if (i + kAhead < n) stage(i + kAhead);
     }
   });
 }
@@ -124,19 +135,26 @@ void backward_impl(const scalar_t* x, const scalar_t* grad_out, scalar_t* grad_t
   const int64_t F = FT > 0 ? FT : n_feat;
   for_each_level(n_levels, [&](int64_t l) {
     const Level lv = levels[l];
-    int64_t idx[8];
-    scalar_t w[8];
+    int64_t idx[kAhead][8];
+    scalar_t w[kAhead][8];
+    auto stage = [&](int64_t j) {
+      const int64_t s = j & (kAhead - 1);
+      corners<scalar_t>(x + 3 * j, lv, idx[s], w[s]);
+      for (int k = 0; k < 8; ++k) __builtin_prefetch(grad_table + idx[s][k] * F, 1, 1);
+    };
+    for (int64_t j = 0; j < std::min(n, kAhead); ++j) stage(j);
     for (int64_t i = 0; i < n; ++i) {
-      corners<scalar_t>(x + 3 * i, lv, idx, w);
+      const int64_t s = i & (kAhead - 1);
       const scalar_t* g = grad_out + (i * n_levels + l) * F;
       for (int k = 0; k < 8; ++k) {
-        scalar_t* row = grad_table + idx[k] * F;
+        scalar_t* row = grad_table + idx[s][k] * F;
         if (FT > 0) {
-          for (int f = 0; f < FT; ++f) row[f] += w[k] * g[f];
+          for (int f = 0; f < FT; ++f) row[f] += w[s][k] * g[f];
         } else {
-          for (int64_t f = 0; f < F; ++f) row[f] += w[k] * g[f];
+          for (int64_t f = 0; f < F; ++f) row[f] += w[s][k] * g[f];
         }
       }
+      if (i + kAhead < n) stage(i + kAhead);
     }
   });
 }
