@@ -205,3 +205,11 @@ def test_frequency_encoding():
     no_input = frequency_encode(batch, L, include_input=False)
     assert no_input.shape == (7, 5, 3 * 2 * L)
     torch.testing.assert_close(no_input, enc(batch)[..., 3:])
+
+
+@pytest.mark.skipif(not _cpp_available(), reason=f"C++ extension unavailable: {hash_grid_fast.extension_error()}")
+def test_cpp_nan_input_is_safe():
+    enc = HashGridEncoding(HashGridConfig(**{**MIXED.__dict__, "backend": "cpp"}))
+    x = torch.tensor([[float("nan"), 0.5, 0.5], [0.0, 0.5, 0.5]])
+    out = enc(x)  # NaN is treated as 0 by the C++ kernel, never an out-of-range row
+    assert torch.isfinite(out).all()

@@ -102,9 +102,15 @@ class LayoutTensors:
                 mult[level] = torch.tensor(PRIMES)
         self.mult = mult.to(device)
         self.n_dense = k
-        # (L, 4) [res, offset, T, dense] for the C++ extension
+        # (L, 5) [res, offset, size, T, dense] for the C++ extension (CPU)
         self.meta = torch.stack(
-            [res, torch.tensor(layout.offsets), torch.full((L,), layout.hashmap_size), torch.tensor(layout.dense).long()],
+            [
+                res,
+                torch.tensor(layout.offsets),
+                torch.tensor(layout.sizes),
+                torch.full((L,), layout.hashmap_size),
+                torch.tensor(layout.dense).long(),
+            ],
             dim=1,
         ).contiguous()
         self._res_float: dict[torch.dtype, torch.Tensor] = {}
@@ -208,9 +214,14 @@ class HashGridFunction(torch.autograd.Function):
             if ctx.backend == "cpp":
                 grad_table = _EXT.backward(x, grad_out, lt.meta, ctx.n_rows, F)
             else:
-                rows = (w[..., None] * grad_out.view(n, L, 1, F)).view(-1, F)  # (N*L*8, F)
+                rows = w[..., None] * grad_out.view(n, L, 1, F)  # (N, L, 8, F)
                 grad_table = torch.zeros(ctx.n_rows, F, dtype=grad_out.dtype, device=grad_out.device)
-                grad_table.index_add_(0, idx, rows)
+                if grad_out.device.type == "cpu":
+                    # CPU index_add_ over 2-D rows is slow; a flat 1-D scatter_add_ is ~3x faster
+                    flat = (idx.view(-1, 1) * F + torch.arange(F, device=idx.device)).view(-1)
+                    grad_table.view(-1).scatter_add_(0, flat, rows.reshape(-1))
+                else:
+                    grad_table.index_add_(0, idx, rows.view(-1, F))
         if ctx.needs_input_grad[0]:
             grad_x = _grad_x(x, table, grad_out, lt)
         return grad_x, grad_table, None, None

@@ -11,6 +11,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 namespace {
@@ -21,17 +22,19 @@ constexpr uint64_t kPrime2 = 805459861ULL;
 struct Level {
   int64_t res;
   int64_t offset;
+  int64_t size;  // rows of this level's table
   int64_t mask;  // T - 1 for hashed levels
   bool dense;
 };
 
 std::vector<Level> make_levels(const torch::Tensor& meta) {
-  // meta: (L, 4) int64 [res, offset, hashmap_size, dense]
+  // meta: (L, 5) int64 [res, offset, size, hashmap_size, dense]
   auto m = meta.contiguous().cpu();
+  TORCH_CHECK(m.dim() == 2 && m.size(1) == 5, "meta must be (L, 5)");
   const int64_t* p = m.data_ptr<int64_t>();
   std::vector<Level> levels(m.size(0));
   for (int64_t l = 0; l < m.size(0); ++l) {
-    levels[l] = Level{p[4 * l + 0], p[4 * l + 1], p[4 * l + 2] - 1, p[4 * l + 3] != 0};
+    levels[l] = Level{p[5 * l + 0], p[5 * l + 1], p[5 * l + 2], p[5 * l + 3] - 1, p[5 * l + 4] != 0};
   }
   return levels;
 }
@@ -44,12 +47,13 @@ inline void corners(const scalar_t* xp, const Level& lv, int64_t* idx, scalar_t*
   const scalar_t scale = static_cast<scalar_t>(lv.res);
   for (int a = 0; a < 3; ++a) {
     scalar_t xa = xp[a];
-    xa = xa < scalar_t(0) ? scalar_t(0) : (xa > scalar_t(1) ? scalar_t(1) : xa);
+    // clamp to [0, 1]; written so that NaN maps to 0 (never an out-of-range row)
+    xa = !(xa > scalar_t(0)) ? scalar_t(0) : (xa > scalar_t(1) ? scalar_t(1) : xa);
     const scalar_t pos = xa * scale;
-    scalar_t fl = std::floor(pos);
-    if (fl > scale - scalar_t(1)) fl = scale - scalar_t(1);
-    c[a] = static_cast<int64_t>(fl);
-    f[a] = pos - fl;
+    int64_t ci = static_cast<int64_t>(pos);  // pos >= 0: truncation == floor, and inlined
+    if (ci > lv.res - 1) ci = lv.res - 1;
+    c[a] = ci;
+    f[a] = pos - static_cast<scalar_t>(ci);
   }
   const scalar_t wx[2] = {scalar_t(1) - f[0], f[0]};
   const scalar_t wy[2] = {scalar_t(1) - f[1], f[1]};
@@ -135,6 +139,9 @@ void backward_impl(const scalar_t* x, const scalar_t* grad_out, scalar_t* grad_t
   const int64_t F = FT > 0 ? FT : n_feat;
   for_each_level(n_levels, [&](int64_t l) {
     const Level lv = levels[l];
+    // each thread zeroes its own levels' rows first: no separate pass over the whole
+    // gradient, and the level's rows are warm in this core's cache for the scatter
+    std::memset(grad_table + lv.offset * F, 0, sizeof(scalar_t) * lv.size * F);
     int64_t idx[kAhead][8];
     scalar_t w[kAhead][8];
     auto stage = [&](int64_t j) {
@@ -198,7 +205,10 @@ torch::Tensor hash_grid_backward(torch::Tensor x, torch::Tensor grad_out, torch:
   grad_out = grad_out.to(x.scalar_type()).contiguous();
   const auto levels = make_levels(meta);
   const int64_t n = x.size(0);
-  auto grad_table = torch::zeros({n_rows, n_feat}, x.options());
+  int64_t covered = 0;
+  for (const auto& lv : levels) covered = std::max(covered, lv.offset + lv.size);
+  TORCH_CHECK(covered == n_rows, "levels do not cover the table");
+  auto grad_table = torch::empty({n_rows, n_feat}, x.options());  // zeroed per level below
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "hash_grid_backward", [&] {
     DISPATCH_F(n_feat, scalar_t, backward_impl, x.data_ptr<scalar_t>(), grad_out.data_ptr<scalar_t>(),
                grad_table.data_ptr<scalar_t>(), n, n_feat, levels);
