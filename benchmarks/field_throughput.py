@@ -4,7 +4,8 @@ One training step = hash encode 2^16 random points + density MLP (32 -> 64 -> 16
 first output is density) + colour MLP (16 SH + 16 geo -> 64 -> 64 -> 3, sigmoid) + MSE
 backward + Adam step (lr 1e-2, betas (0.9, 0.99), grid eps 1e-15, as the trainer builds it).
 Median of ``--steps`` steps after ``--warmup`` steps, for each fast backend and for the plain
-eager reference (per level, per corner ``table[idx]`` with autograd), in one run. Also times
+eager reference (per level, per corner ``table[idx]`` with autograd), in one run, interleaved
+round-robin so that load from other processes hits all configurations alike. Also times
 the optimizer alone (foreach / fused / lazy row-sparse Adam) and a bare ``index_add_`` of
 N * L * 8 random rows, the memory-bound floor of the backward scatter.
 
@@ -68,29 +69,48 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_training(cfg, optim_kind, data, steps, warmup, device, seed=0):
-    """Median seconds per training step."""
-    torch.manual_seed(seed)
-    field = TinyField(cfg).to(device)
-    groups = param_groups(field)
-    if optim_kind == "fused":
-        opt = hash_grid_fast.make_optimizer(groups, lr=1e-2, betas=(0.9, 0.99))
-    else:  # the trainer's plain construction (foreach step by default)
-        opt = torch.optim.Adam(groups, lr=1e-2, betas=(0.9, 0.99))
-    x, d, target = data
-    times = []
-    for i in range(warmup + steps):
-        sync(device)
+class Trainee:
+    """One field + optimizer to time; ``step()`` runs and times one training step."""
+
+    def __init__(self, name, cfg, optim_kind, data, device, seed=0):
+        torch.manual_seed(seed)
+        self.name, self.optim_kind, self.data, self.device = name, optim_kind, data, device
+        self.field = TinyField(cfg).to(device)
+        groups = param_groups(self.field)
+        if optim_kind == "fused":
+            self.opt = hash_grid_fast.make_optimizer(groups, lr=1e-2, betas=(0.9, 0.99))
+        else:  # the trainer's plain construction (foreach step by default)
+            self.opt = torch.optim.Adam(groups, lr=1e-2, betas=(0.9, 0.99))
+        self.backend = self.field.grid.backend_for(device)
+        self.times: list[float] = []
+
+    def step(self, record: bool) -> None:
+        x, d, target = self.data
+        sync(self.device)
         t0 = time.perf_counter()
-        opt.zero_grad(set_to_none=True)
-        density, rgb = field(x, d)
+        self.opt.zero_grad(set_to_none=True)
+        density, rgb = self.field(x, d)
         loss = torch.nn.functional.mse_loss(rgb, target) + 1e-4 * density.mean()
         loss.backward()
-        opt.step()
-        sync(device)
-        if i >= warmup:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times), field.grid.backend_for(device)
+        self.opt.step()
+        sync(self.device)
+        if record:
+            self.times.append(time.perf_counter() - t0)
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.times)
+
+
+def run_interleaved(fast: list[Trainee], ref: Trainee | None, steps: int, ref_steps: int, warmup: int) -> None:
+    """Round-robin over all trainees, one step each per round, so that load from other
+    processes on a shared machine hits every configuration alike."""
+    for r in range(warmup + max(steps, ref_steps)):
+        for t in fast:
+            if r < warmup + steps:
+                t.step(record=r >= warmup)
+        if ref is not None and r < 1 + ref_steps:  # the slow reference: 1 warm-up step
+            ref.step(record=r >= 1)
 
 
 def lazy_adam_step(p, grad, m, v, step, lr=1e-2, b1=0.9, b2=0.99, eps=1e-15):
@@ -163,7 +183,19 @@ def micro_benchmarks(cfg, n_points, device, reps=5):
         grid.params.detach().reshape(-1).index_select(0, flat_idx)
 
     lines.append(f"  bare gather of the same {n_updates / 1e6:.1f} M rows: {med(gather):.1f} ms")
-    del flat_src
+
+    def flat_scatter():
+        torch.zeros(n_rows * F, device=device).scatter_add_(0, flat_idx, flat_src)
+
+    lines.append(f"  bare 1-D scatter_add_ of the same rows: {med(flat_scatter):.1f} ms")
+    ext = hash_grid_fast.load_extension() if device.type == "cpu" else None
+    if ext is not None:
+        lt = grid._lt(device)
+        table = grid.params.detach()
+        g_out = torch.randn(n_points, L * F)
+        fwd = med(lambda: ext.forward(x, table, lt.meta))
+        bwd = med(lambda: ext.backward(x, g_out, lt.meta, n_rows, F))
+        lines.append(f"  C++ encode kernel alone: forward {fwd:.1f} ms, backward (zero + scatter) {bwd:.1f} ms")
     return lines
 
 
@@ -213,18 +245,23 @@ def main(argv=None) -> None:
         backends = ["cpp", "torch"] if device.type == "cpu" and hash_grid_fast.load_extension() else ["torch"]
     else:
         backends = [args.backend]
-    results = {}
-    for backend in backends:
-        cfg = HashGridConfig(**{**base.__dict__, "backend": backend})
-        for optim_kind in ("foreach", "fused"):
-            sec, used = time_training(cfg, optim_kind, data, args.steps, args.warmup, device)
-            results[(used, optim_kind)] = sec
-            print(f"  fast  backend={used:<6} Adam {optim_kind:<8}: {sec * 1e3:8.1f} ms/step  "
-                  f"{args.points / sec / 1e6:6.3f} M points/s")
-    ref_sec = None
+    fast = [
+        Trainee(f"fast  backend={backend}", HashGridConfig(**{**base.__dict__, "backend": backend}), optim_kind, data, device)
+        for backend in backends
+        for optim_kind in ("foreach", "fused")
+    ]
+    ref = None
     if not args.no_reference:
-        cfg = HashGridConfig(**{**base.__dict__, "backend": "reference"})
-        ref_sec, _ = time_training(cfg, "foreach", data, args.ref_steps, 1, device)
+        ref = Trainee("eager reference", HashGridConfig(**{**base.__dict__, "backend": "reference"}), "foreach", data, device)
+    run_interleaved(fast, ref, args.steps, args.ref_steps, args.warmup)
+    results = {}
+    for t in fast:
+        results[(t.backend, t.optim_kind)] = t.median
+        print(f"  fast  backend={t.backend:<6} Adam {t.optim_kind:<8}: {t.median * 1e3:8.1f} ms/step  "
+              f"{args.points / t.median / 1e6:6.3f} M points/s")
+    ref_sec = None
+    if ref is not None:
+        ref_sec = ref.median
         print(f"  eager reference    Adam foreach : {ref_sec * 1e3:8.1f} ms/step  {args.points / ref_sec / 1e6:6.3f} M points/s")
     if not args.no_micro:
         print("micro-benchmarks:")

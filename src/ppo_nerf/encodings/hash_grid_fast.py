@@ -131,20 +131,25 @@ def _corner_frac(x: torch.Tensor, lt: LayoutTensors) -> tuple[torch.Tensor, torc
 
 
 def corner_indices(corner: torch.Tensor, lt: LayoutTensors) -> torch.Tensor:
-    """Flat table rows of the 8 corners, (N, L, 8) int64; corner c has bits (x, y, z)."""
+    """Flat table rows of the 8 corners, (N, L, 8) int64; corner c has bits (x, y, z).
+
+    Per-axis terms are computed on the small (N, L, 2, 3) tensor (dense: offset folded into
+    x; hashed: the mod-T mask, which distributes over xor); the full (N, L, 8) tensor is
+    written once by the final add/xor and, for hashed levels, once more by the offset add.
+    """
+    n, L = corner.shape[0], lt.layout.n_levels
     axis = torch.stack([corner, corner + 1], dim=2) * lt.mult[None, :, None, :]  # (N, L, 2, 3)
-    ax, ay, az = axis[..., 0], axis[..., 1], axis[..., 2]  # (N, L, 2) each
     k = lt.n_dense
-    parts = []
-    if k > 0:  # dense levels (a prefix): x + y s + z s^2
-        d = az[:, :k, :, None, None] + ay[:, :k, None, :, None] + ax[:, :k, None, None, :]
-        parts.append(d.reshape(corner.shape[0], k, 8))
-    if k < lt.layout.n_levels:  # hashed levels: xor of prime products, mod T
-        h = az[:, k:, :, None, None] ^ ay[:, k:, None, :, None] ^ ax[:, k:, None, None, :]
-        h = h & (lt.layout.hashmap_size - 1)
-        parts.append(h.reshape(corner.shape[0], -1, 8))
-    idx = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-    return idx + lt.offsets[None, :, None]
+    idx = torch.empty(n, L, 2, 2, 2, dtype=torch.int64, device=corner.device)  # (N, L, z, y, x)
+    if k > 0:  # dense levels (a prefix): offset + x + y s + z s^2
+        d = axis[:, :k]
+        ax = d[..., 0] + lt.offsets[None, :k, None]
+        torch.add(d[..., 2, None, None] + d[..., 1][:, :, None, :, None], ax[:, :, None, None, :], out=idx[:, :k])
+    if k < L:  # hashed levels: offset + ((x p0) ^ (y p1) ^ (z p2)) mod T
+        h = axis[:, k:] & (lt.layout.hashmap_size - 1)
+        torch.bitwise_xor(h[..., 2, None, None] ^ h[..., 1][:, :, None, :, None], h[..., 0][:, :, None, None, :], out=idx[:, k:])
+        idx[:, k:] += lt.offsets[None, k:, None, None, None]
+    return idx.view(n, L, 8)
 
 
 def corner_weights(frac: torch.Tensor) -> torch.Tensor:
