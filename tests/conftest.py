@@ -21,3 +21,11 @@ def lego_path() -> Path:
     if not (path / "transforms_train.json").is_file():
         pytest.skip(f"lego data not found at {path} (set PPO_NERF_DATA to the folder containing lego)")
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_scene(tmp_path_factory) -> Path:
+    """A small procedural scene (32x32, 24 train views), made once per test session."""
+    from ppo_nerf.data.scene_generator import make_scene
+
+    return make_scene(tmp_path_factory.mktemp("scene"), n_train=24, n_val=2, n_test=3, resolution=32, seed=0)

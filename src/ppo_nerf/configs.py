@@ -17,6 +17,7 @@ from ppo_nerf.fields.nerf import NeRFFieldConfig
 from ppo_nerf.fields.ngp import NGPFieldConfig
 from ppo_nerf.samplers.hierarchical import HierarchicalSamplerConfig
 from ppo_nerf.samplers.occupancy import OccupancyGridConfig
+from ppo_nerf.samplers.ppo import PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSamplerConfig
 
 
@@ -30,8 +31,8 @@ class SamplerConfig:
     """Settings of the occupancy-grid sampler."""
     hierarchical: HierarchicalSamplerConfig = field(default_factory=HierarchicalSamplerConfig)
     """Settings of the original NeRF's coarse-to-fine sampler."""
-    ppo: dict = field(default_factory=dict)
-    """Settings of the PPO sampler (its own dataclass, stored as a plain dict)."""
+    ppo: PPOSamplerConfig = field(default_factory=PPOSamplerConfig)
+    """Settings of the PPO sampling agent."""
 
 
 @dataclass
@@ -127,12 +128,22 @@ def _nerf() -> RunConfig:
     )
 
 
-PRESETS = {"ngp-occ": _ngp_occ, "ngp-uniform": _ngp_uniform, "nerf": _nerf}
+def _ppo_nerf() -> RunConfig:
+    """This project's PPO-NeRF: the paper's agent with the additive reward, per-bit counterfactual
+    advantages and the occupancy grid in the state (see docs/ppo.md for the study behind it)."""
+    return RunConfig(method="ppo-nerf", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="ppo")))
 
 
-def register_preset(name: str, factory) -> None:
-    """Later modules (the PPO sampler) add their presets here."""
-    PRESETS[name] = factory
+def _ppo_nerf_paper() -> RunConfig:
+    """Every setting as the paper states it: state = Fourier(origin, L=10) + Fourier(direction, L=4),
+    Eq. 1 with alpha=1000, beta=10, advantage R - V(s); exploration rays use uniform samples."""
+    ppo = PPOSamplerConfig(occupancy_state=False, occupancy_gate=False, explore_sampler="uniform",
+                           reward="paper", advantage="ray")
+    return RunConfig(method="ppo-nerf-paper", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="ppo", ppo=ppo)))
+
+
+PRESETS = {"ngp-occ": _ngp_occ, "ngp-uniform": _ngp_uniform, "nerf": _nerf, "ppo-nerf": _ppo_nerf,
+           "ppo-nerf-paper": _ppo_nerf_paper}
 
 
 def preset(name: str) -> RunConfig:

@@ -33,7 +33,8 @@ class Model(nn.Module):
         raise NotImplementedError
 
     def update(self, step: int, **kwargs) -> dict[str, float]:
-        return self.sampler.update(step, density_fn=self.density_fn, **kwargs)
+        """After each optimiser step: the sampler's hook (grid refresh, PPO update)."""
+        return self.sampler.update(step, density_fn=self.density_fn, field=self.field, **kwargs)
 
 
 def shade(field: nn.Module, rays: RayBundle, samples: RaySamples, background: torch.Tensor) -> dict:
@@ -45,8 +46,7 @@ def shade(field: nn.Module, rays: RayBundle, samples: RaySamples, background: to
         return {"rgb": bg.clone(), "opacity": z, "depth": z, "weights": z[:0],
                 "samples_per_ray": torch.zeros(n, dtype=torch.long, device=z.device)}
     x = samples.positions(rays)
-    d = rays.directions[samples.ray_indices]
-    sigma, rgb = field(x, d)
+    sigma, rgb = field(x, rays.directions, ray_indices=samples.ray_indices)
     return volume_render(samples, sigma, rgb, background)
 
 

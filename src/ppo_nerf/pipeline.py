@@ -16,14 +16,8 @@ from ppo_nerf.fields.ngp import NGPField
 from ppo_nerf.models import Model, NGPModel, VanillaNeRFModel
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
 from ppo_nerf.samplers.occupancy import OccupancyGridSampler
+from ppo_nerf.samplers.ppo import PPOSampler
 from ppo_nerf.samplers.uniform import UniformSampler
-
-SAMPLER_BUILDERS = {}  # kind -> callable(cfg: RunConfig, aabb) -> Sampler; extended by later modules
-
-
-def register_sampler(kind: str, builder) -> None:
-    SAMPLER_BUILDERS[kind] = builder
-
 
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
@@ -49,8 +43,8 @@ def build_model(cfg: RunConfig, aabb: torch.Tensor) -> Model:
         sampler = UniformSampler(m.sampler.uniform)
     elif kind == "occupancy":
         sampler = OccupancyGridSampler(m.sampler.occupancy, aabb)
-    elif kind in SAMPLER_BUILDERS:
-        sampler = SAMPLER_BUILDERS[kind](cfg, aabb)
+    elif kind == "ppo":
+        sampler = PPOSampler(m.sampler.ppo, aabb)
     else:
         raise PPONeRFError(f"unknown sampler {kind!r}")
     return NGPModel(field, sampler)

@@ -151,7 +151,7 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            hook_stats = model.update(step, rays=rays, out=out, target=target)
+            hook_stats = model.update(step, rays=rays, out=out, target=target, background=bg, progress=min(progress, 1.0))
 
             n_samples = int(out["samples_per_ray"].sum())
             rays_seen += n_rays

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from torch import nn
@@ -60,8 +61,13 @@ class NeRFField(nn.Module):
     def density(self, x: torch.Tensor) -> torch.Tensor:
         return torch.relu(self.sigma_head(self._trunk(x))[:, 0])
 
-    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, d: torch.Tensor, ray_indices: Optional[torch.Tensor] = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """As NGPField.forward: with ray_indices, d is one direction per ray."""
         h = self._trunk(x)
         sigma = torch.relu(self.sigma_head(h)[:, 0])
-        rgb = torch.sigmoid(self.rgb_head(torch.cat([self.feature(h), frequency_encode(d, self.cfg.dir_freqs)], -1)))
+        enc = frequency_encode(d, self.cfg.dir_freqs)
+        if ray_indices is not None:
+            enc = enc[ray_indices]
+        rgb = torch.sigmoid(self.rgb_head(torch.cat([self.feature(h), enc], -1)))
         return sigma, rgb

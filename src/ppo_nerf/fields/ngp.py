@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import torch
 from torch import nn
@@ -61,10 +62,18 @@ class NGPField(nn.Module):
         """Density at world points (N, 3) -> (N,)."""
         return self._geometry(x)[0]
 
-    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x: (N, 3) world points, d: (N, 3) unit directions -> sigma (N,), rgb (N, 3)."""
+    def forward(self, x: torch.Tensor, d: torch.Tensor, ray_indices: Optional[torch.Tensor] = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (N, 3) world points, d: (N, 3) unit directions -> sigma (N,), rgb (N, 3).
+
+        With ``ray_indices`` (N,), d holds one direction per ray (R, 3): the SH encoding is then
+        computed once per ray instead of once per sample.
+        """
         sigma, geo = self._geometry(x)
-        rgb = torch.sigmoid(self.color_mlp(torch.cat([sh_encode(d, self.cfg.sh_degree), geo], -1)))
+        sh = sh_encode(d, self.cfg.sh_degree)
+        if ray_indices is not None:
+            sh = sh[ray_indices]
+        rgb = torch.sigmoid(self.color_mlp(torch.cat([sh, geo], -1)))
         return sigma, rgb
 
 

@@ -1,0 +1,74 @@
+"""Exact per-interval counterfactual rewards by re-compositing.
+
+Given the field evaluated once at every interval of a ray (no gradient), the colour of any mask
+is a cheap re-composite. For the sampled mask m and each interval i we compute the reward of m
+with bit i flipped, so each bit's advantage is R(m) - R(m with bit i flipped): exact credit
+assignment for 192 decisions from one evaluation (a per-bit counterfactual baseline, in the
+spirit of COMA, Foerster et al. 2018).
+
+With a_j = m_j * alpha_j, the composite is C = F_i + T_i * G_i for every i, where
+F_i = sum_{j<i} T_j a_j c_j (front), T_i = prod_{j<i} (1 - a_j) and G_i = a_i c_i + (1 - a_i) G_{i+1},
+G_K = background (the back, normalised by its transmittance). Setting bit i to v gives
+C_i(v) = F_i + T_i * (v alpha_i c_i + (1 - v alpha_i) G_{i+1}).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (mse, s_ratio) -> reward
+
+
+def composite_dense(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, background: torch.Tensor
+                    ) -> torch.Tensor:
+    """Colour of masked intervals: alphas, mask (R, K), rgbs (R, K, 3), background (R, 3) -> (R, 3)."""
+    a = alphas * mask
+    trans = torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), 1.0 - a[:, :-1]], 1), 1)
+    w = trans * a
+    return (w[..., None] * rgbs).sum(1) + (1.0 - w.sum(1))[:, None] * background
+
+
+def flip_rewards(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, background: torch.Tensor,
+                 target: torch.Tensor, reward_fn: RewardFn, n_bins: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reward of the mask and of every single-bit flip.
+
+    alphas (R, K) = 1 - exp(-sigma * delta) of every interval, rgbs (R, K, 3), mask (R, K) bool,
+    background, target (R, 3); S_ratio = (number of sampled bits) / n_bins.
+    Returns reward (R,) and flipped_reward (R, K).
+    """
+    r, k = alphas.shape
+    m = mask.to(alphas.dtype)
+    a = alphas * m  # (R, K)
+    one_minus = 1.0 - a
+    trans = torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), one_minus[:, :-1]], 1), 1)  # T_i (R, K)
+    front = torch.cumsum(torch.cat([torch.zeros_like(rgbs[:, :1]), (trans * a)[:, :-1, None] * rgbs[:, :-1]], 1), 1)
+    # back[:, i] = G_{i+1}: composite of the intervals after i, normalised by their transmittance.
+    back = torch.empty_like(rgbs)
+    g = background
+    for i in range(k - 1, -1, -1):
+        back[:, i] = g
+        g = a[:, i, None] * rgbs[:, i] + one_minus[:, i, None] * g
+    colour = g  # G_0 = the mask's composite, (R, 3)
+    flipped = 1.0 - m  # (R, K) the other value of each bit
+    fa = (flipped * alphas)[..., None]
+    c_flip = front + trans[..., None] * (fa * rgbs + (1.0 - fa) * back)  # (R, K, 3)
+    s = m.sum(1) / n_bins  # (R,)
+    s_flip = s[:, None] + (flipped - m) / n_bins  # (R, K)
+    reward = reward_fn(((colour - target) ** 2).mean(-1), s)
+    reward_flip = reward_fn(((c_flip - target[:, None]) ** 2).mean(-1), s_flip)
+    return reward, reward_flip
+
+
+def flip_rewards_reference(alphas, rgbs, mask, background, target, reward_fn, n_bins):
+    """Brute force: re-composite every flipped mask (for tests)."""
+    reward = reward_fn(((composite_dense(alphas, rgbs, mask.float(), background) - target) ** 2).mean(-1),
+                       mask.float().sum(1) / n_bins)
+    out = torch.empty_like(alphas)
+    for i in range(alphas.shape[1]):
+        m2 = mask.clone()
+        m2[:, i] = ~m2[:, i]
+        c = composite_dense(alphas, rgbs, m2.float(), background)
+        out[:, i] = reward_fn(((c - target) ** 2).mean(-1), m2.float().sum(1) / n_bins)
+    return reward, out

@@ -1,0 +1,256 @@
+"""The PPO sampling agent of PPO-NeRF (paper Sec. 3.2-3.3), trained end to end with the field.
+
+State: the ray's origin and direction through Fourier features (L=10 and L=4, Table 1); as a
+measured extension, also the occupancy grid's 192 bits along the ray, so the agent can learn what
+a grid cannot know (what lies behind the first surface). Action: 192 Bernoulli bits, sample or
+skip each uniform interval of the ray's segment inside the scene box; a skipped interval has no
+density. Each ray is a one-step episode.
+
+Training (`sample` in train mode, then `update` after the field's optimiser step):
+1. every ray draws a stochastic mask from the policy; a scheduled fraction of rays ("exploration
+   rays") is instead sampled policy-independently (occupancy grid or uniform), so the field keeps
+   learning the space the policy skips (the co-training trap);
+2. the field renders the chosen intervals and the MSE trains it by backpropagation (the trainer);
+3. for up to `rollout_rays` rays the field is evaluated once at every candidate interval without
+   gradient, so the reward of the sampled mask and of each single-bit flip is a cheap re-composite;
+   the reward combines that MSE with the sampling ratio (Eq. 1, or the additive alternative);
+4. PPO (per-bit clipping, entropy per bit) updates the actor and critic on those rays.
+
+Inference: a deterministic mask, probability > threshold, optionally with early termination.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+from torch import nn
+
+from ppo_nerf.encodings.frequency import frequency_encode
+from ppo_nerf.rays import RayBundle, RaySamples
+from ppo_nerf.rendering import render_weights
+from ppo_nerf.rl.bernoulli import bernoulli_log_prob, bernoulli_sample
+from ppo_nerf.rl.counterfactual import flip_rewards
+from ppo_nerf.rl.ppo import PPOConfig, Rollout, ppo_update
+from ppo_nerf.rl.rewards import REWARDS
+from ppo_nerf.samplers.base import DensityFn, Sampler
+from ppo_nerf.samplers.occupancy import OccupancyGridConfig, OccupancyGridSampler
+from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+
+
+@dataclass
+class PPOSamplerConfig:
+    n_bins: int = 192
+    """Uniform candidate intervals per ray (the action has one bit each)."""
+    pos_freqs: int = 10
+    """Fourier-feature frequencies L of the ray origin (Table 1: 10)."""
+    dir_freqs: int = 4
+    """Fourier-feature frequencies L of the ray direction (Table 1: 4)."""
+    occupancy_state: bool = True
+    """Add the occupancy grid's bits at the 192 interval midpoints to the state (beyond the paper)."""
+    occupancy_gate: bool = True
+    """Never sample an interval whose midpoint lies in an empty grid cell (its bit is then not a decision)."""
+    hidden_dim: int = 128
+    """Width of the actor's hidden layers."""
+    hidden_layers: int = 2
+    """Hidden layers of the actor (the critic has two of 64)."""
+    init_rate: float = 0.5
+    """Initial probability of sampling each interval (the actor's output bias)."""
+    threshold: float = 0.5
+    """At inference an interval is sampled where its probability exceeds this."""
+    reward: str = "additive"
+    """"paper" (Eq. 1, rounding included) or "additive" (-alpha*MSE - cost*S, no rounding)."""
+    alpha: float = 1000.0
+    """Rendering-fidelity weight alpha (Table 1: 1000)."""
+    beta: float = 10.0
+    """Sampling-efficiency weight beta of the paper's reward (Table 1: 10)."""
+    cost: float = 10.0
+    """Cost per unit sampling ratio of the additive reward: each sampled interval costs cost/192."""
+    advantage: str = "counterfactual"
+    """"counterfactual": per-bit R(m) - R(m with the bit flipped); "ray": R - V(s) for every bit."""
+    rollout_rays: int = 1024
+    """Rays per step whose every interval is evaluated (no gradient) for the PPO update."""
+    update_every: int = 1
+    """Training steps between PPO updates."""
+    lr: float = 1e-3
+    """Adam learning rate of the actor and critic."""
+    explore_start: float = 1.0
+    """Fraction of training rays sampled policy-independently at the start..."""
+    explore_end: float = 0.25
+    """...decaying linearly to this fraction..."""
+    explore_decay: float = 0.3
+    """...over this fraction of the training budget (steps or time)."""
+    explore_sampler: str = "occupancy"
+    """Policy-independent sampler of the exploration rays: "occupancy" or "uniform"."""
+    early_termination: float = 0.0
+    """At inference, drop intervals behind transmittance below this (0: the mask alone decides)."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """The PPO update."""
+    occupancy: OccupancyGridConfig = field(default_factory=OccupancyGridConfig)
+    """The grid used for gating, the extended state and exploration rays."""
+
+
+def _mlp(in_dim: int, hidden: int, layers: int, out_dim: int, out_gain: float) -> nn.Sequential:
+    mods: list[nn.Module] = []
+    d = in_dim
+    for _ in range(layers):
+        lin = nn.Linear(d, hidden)
+        nn.init.orthogonal_(lin.weight, math.sqrt(2))
+        nn.init.zeros_(lin.bias)
+        mods += [lin, nn.ReLU(inplace=True)]
+        d = hidden
+    head = nn.Linear(d, out_dim)
+    nn.init.orthogonal_(head.weight, out_gain)  # CleanRL: small actor head, so the start is near the bias
+    nn.init.zeros_(head.bias)
+    mods.append(head)
+    return nn.Sequential(*mods)
+
+
+class PPOSampler(Sampler):
+    def __init__(self, cfg: PPOSamplerConfig, aabb: torch.Tensor):
+        super().__init__()
+        if cfg.reward not in REWARDS:
+            raise ValueError(f"unknown reward {cfg.reward!r}: choose one of {', '.join(REWARDS)}")
+        if cfg.advantage not in ("counterfactual", "ray"):
+            raise ValueError(f"unknown advantage {cfg.advantage!r}: counterfactual or ray")
+        self.cfg = cfg
+        self.register_buffer("aabb", aabb.clone().float())
+        self.uses_grid = cfg.occupancy_state or cfg.occupancy_gate or cfg.explore_sampler == "occupancy"
+        self.grid = OccupancyGridSampler(cfg.occupancy, aabb)
+        self.state_dim = 3 * (1 + 2 * cfg.pos_freqs) + 3 * (1 + 2 * cfg.dir_freqs) + (cfg.n_bins if cfg.occupancy_state else 0)
+        self.actor = _mlp(self.state_dim, cfg.hidden_dim, cfg.hidden_layers, cfg.n_bins, 0.01)
+        with torch.no_grad():
+            self.actor[-1].bias.fill_(math.log(cfg.init_rate / (1 - cfg.init_rate)))
+        self.critic = _mlp(self.state_dim, 64, 2, 1, 1.0)
+        self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()), lr=cfg.lr,
+                                          eps=1e-5)
+        self.explore_fraction = cfg.explore_start
+        self._rollout: Optional[dict] = None
+
+    # ------------------------------------------------------------------ state and policy
+    def bins(self, rays: RayBundle, jitter: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """t_starts, t_ends (R, K); valid (R, K) intervals of positive length; occupied (R, K) grid bits."""
+        starts, ends = uniform_bins(rays, self.cfg.n_bins, jitter)
+        valid = ends > starts
+        if self.uses_grid:
+            mid = 0.5 * (starts + ends)
+            pts = rays.origins[:, None, :] + rays.directions[:, None, :] * mid[..., None]
+            occupied = self.grid.occupied(pts.reshape(-1, 3)).view_as(starts) & valid
+        else:
+            occupied = valid
+        return starts, ends, valid, occupied
+
+    def states(self, rays: RayBundle, occupied: torch.Tensor) -> torch.Tensor:
+        """Policy input (R, D): Fourier(origin, L=10), Fourier(direction, L=4)[, occupancy bits]."""
+        centre = 0.5 * (self.aabb[0] + self.aabb[1])
+        half = 0.5 * (self.aabb[1] - self.aabb[0]).max()
+        parts = [frequency_encode((rays.origins - centre) / half, self.cfg.pos_freqs),
+                 frequency_encode(rays.directions, self.cfg.dir_freqs)]
+        if self.cfg.occupancy_state:
+            parts.append(occupied.float())
+        return torch.cat(parts, -1)
+
+    def logits(self, states: torch.Tensor) -> torch.Tensor:
+        return self.actor(states)  # (R, K)
+
+    def value(self, states: torch.Tensor) -> torch.Tensor:
+        return self.critic(states)[:, 0]  # (R,)
+
+    def decidable(self, valid: torch.Tensor, occupied: torch.Tensor) -> torch.Tensor:
+        return occupied if self.cfg.occupancy_gate else valid
+
+    # ------------------------------------------------------------------ sampling
+    @torch.no_grad()
+    def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
+        starts, ends, valid, occupied = self.bins(rays, self.training)
+        states = self.states(rays, occupied)
+        logits = self.logits(states)
+        allowed = self.decidable(valid, occupied)
+        if not self.training:
+            keep = (torch.sigmoid(logits) > self.cfg.threshold) & allowed
+            samples = pack_dense(starts, ends, keep)
+            if self.cfg.early_termination > 0 and density_fn is not None and len(samples) > 0:
+                _, trans, _ = render_weights(samples, density_fn(samples.positions(rays)))
+                samples = samples.select(trans >= self.cfg.early_termination)
+            return samples
+
+        bits = bernoulli_sample(logits)
+        n = len(rays)
+        explore = torch.rand(n, device=logits.device) < self.explore_fraction  # (R,)
+        explore_keep = occupied if self.cfg.explore_sampler == "occupancy" else valid
+        keep = torch.where(explore[:, None], explore_keep, bits & allowed)
+        samples = pack_dense(starts, ends, keep)
+        if (self.cfg.explore_sampler == "occupancy" and self.grid.cfg.early_termination > 0 and density_fn is not None
+                and explore.any() and len(samples) > 0):
+            # Early termination on the exploration rays, exactly as the occupancy-grid sampler does.
+            sel = explore[samples.ray_indices]
+            sub = samples.select(sel)
+            _, trans, _ = render_weights(sub, density_fn(sub.positions(rays)))
+            drop = torch.zeros(len(samples), dtype=torch.bool, device=sel.device)
+            drop[sel.nonzero(as_tuple=True)[0][trans < self.grid.cfg.early_termination]] = True
+            samples = samples.select(~drop)
+        m = min(n, self.cfg.rollout_rays)
+        self._rollout = {"rays": rays[:m], "states": states[:m], "bits": bits[:m], "starts": starts[:m],
+                         "ends": ends[:m], "allowed": allowed[:m],
+                         "log_prob": bernoulli_log_prob(logits[:m], bits[:m]),
+                         "policy_spr": float((bits & allowed).float().sum(1).mean()),
+                         "greedy_spr": float(((torch.sigmoid(logits) > self.cfg.threshold) & allowed).float().sum(1).mean())}
+        return samples
+
+    # ------------------------------------------------------------------ learning
+    def reward_fn(self):
+        fn, c = REWARDS[self.cfg.reward], self.cfg
+        return lambda mse, s: fn(mse, s, alpha=c.alpha, beta=c.beta, cost=c.cost)
+
+    @torch.no_grad()
+    def evaluate_all_bins(self, field: nn.Module, ro: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Field at every decidable interval of the rollout rays: alphas (R, K), rgbs (R, K, 3)."""
+        rays, allowed = ro["rays"], ro["allowed"]
+        ray_idx, bin_idx = allowed.nonzero(as_tuple=True)
+        t0, t1 = ro["starts"][ray_idx, bin_idx], ro["ends"][ray_idx, bin_idx]
+        x = rays.origins[ray_idx] + rays.directions[ray_idx] * (0.5 * (t0 + t1))[:, None]
+        alphas = torch.zeros_like(ro["starts"])
+        rgbs = torch.zeros(ro["starts"].shape + (3,), device=alphas.device)
+        if len(ray_idx) > 0:
+            sigma, rgb = field(x, rays.directions, ray_indices=ray_idx)
+            alphas[ray_idx, bin_idx] = 1.0 - torch.exp(-sigma * (t1 - t0))
+            rgbs[ray_idx, bin_idx] = rgb
+        return alphas, rgbs
+
+    def update(self, step: int, density_fn: Optional[DensityFn] = None, field: Optional[nn.Module] = None,
+               target: Optional[torch.Tensor] = None, background: Optional[torch.Tensor] = None,
+               progress: float = 0.0, **kwargs) -> dict[str, float]:
+        stats: dict[str, float] = {}
+        if self.uses_grid:
+            stats.update(self.grid.update(step, density_fn=density_fn))
+        c = self.cfg
+        frac = min(progress / c.explore_decay, 1.0) if c.explore_decay > 0 else 1.0
+        self.explore_fraction = c.explore_start + (c.explore_end - c.explore_start) * frac
+        stats["ppo/explore_fraction"] = self.explore_fraction
+        ro, self._rollout = self._rollout, None
+        if ro is None or field is None or target is None or step % c.update_every != 0:
+            return stats
+        m = ro["states"].shape[0]
+        bg = background[:m] if background is not None and background.dim() == 2 else (
+            background.expand(m, 3) if background is not None else torch.ones(m, 3, device=target.device))
+        alphas, rgbs = self.evaluate_all_bins(field, ro)
+        mask = ro["bits"] & ro["allowed"]
+        reward, reward_flip = flip_rewards(alphas, rgbs, mask, bg, target[:m], self.reward_fn(), c.n_bins)
+        with torch.no_grad():
+            values = self.value(ro["states"])
+        if c.advantage == "counterfactual":
+            adv = reward[:, None] - reward_flip  # (R, K): how much better the taken bit is than its flip
+        else:
+            adv = (reward - values)[:, None].expand_as(alphas).contiguous()
+        batch = Rollout(states=ro["states"], bits=ro["bits"], old_log_prob=ro["log_prob"], valid=ro["allowed"],
+                        adv=adv, returns=reward, old_values=values)
+        params = list(self.actor.parameters()) + list(self.critic.parameters())
+        with torch.enable_grad():
+            stats.update(ppo_update(self.logits, self.value, params, self.optimizer, batch, c.ppo))
+        stats["ppo/mean_reward"] = float(reward.mean())
+        stats["ppo/samples_per_ray"] = ro["policy_spr"]
+        stats["ppo/greedy_samples_per_ray"] = ro["greedy_spr"]
+        stats["ppo/decidable_per_ray"] = float(ro["allowed"].float().sum(1).mean())
+        return stats

@@ -1,0 +1,89 @@
+import torch
+
+from ppo_nerf.rays import make_ray_bundle
+from ppo_nerf.samplers.hierarchical import HierarchicalSampler, HierarchicalSamplerConfig, sample_pdf
+from ppo_nerf.samplers.occupancy import OccupancyGridConfig, OccupancyGridSampler
+from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
+
+AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
+
+
+def rays(n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    o = torch.randn(n, 3, generator=g)
+    o = 4.0 * o / o.norm(dim=-1, keepdim=True)
+    target = 0.2 * torch.randn(n, 3, generator=g)
+    d = target - o
+    d = d / d.norm(dim=-1, keepdim=True)
+    return make_ray_bundle(o, d, AABB)
+
+
+def test_uniform_sampler_covers_segment_with_192_bins():
+    r = rays()
+    s = UniformSampler(UniformSamplerConfig()).eval().sample(r)
+    assert len(s) == 192 * len(r)
+    per_ray = torch.bincount(s.ray_indices, minlength=len(r))
+    assert (per_ray == 192).all()
+    first = s.t_starts.view(len(r), 192)[:, 0]
+    last = s.t_ends.view(len(r), 192)[:, -1]
+    assert torch.allclose(first, r.near) and torch.allclose(last, r.far, atol=1e-5)
+    assert (s.extras["bin_index"].view(len(r), 192) == torch.arange(192)).all()
+
+
+def test_uniform_sampler_training_jitter_stays_in_segment():
+    r = rays()
+    s = UniformSampler(UniformSamplerConfig()).train().sample(r)
+    assert (s.t_starts >= r.near[s.ray_indices] - 1e-6).all()
+    assert (s.t_ends <= r.far[s.ray_indices] + 1e-6).all()
+    assert (s.t_ends > s.t_starts).all()
+
+
+def test_occupancy_grid_skips_an_empty_scene_entirely():
+    grid = OccupancyGridSampler(OccupancyGridConfig(resolution=32, warmup_steps=0), AABB)
+    empty = lambda x: torch.zeros(x.shape[0])  # noqa: E731
+    for step in range(0, 16 * 10, 16):
+        grid.update(step, density_fn=empty)
+    assert not grid.binary.any()
+    s = grid.eval().sample(rays(), density_fn=empty)
+    assert len(s) == 0
+
+
+def test_occupancy_grid_keeps_a_sphere_and_terminates_early():
+    def sphere(x):
+        return torch.where(x.norm(dim=-1) < 0.7, torch.full_like(x[:, 0], 500.0), torch.zeros_like(x[:, 0]))
+
+    grid = OccupancyGridSampler(OccupancyGridConfig(resolution=32), AABB)
+    for step in range(0, 64, 16):
+        grid.update(step, density_fn=sphere)
+    occ = grid.binary.view(32, 32, 32)
+    assert occ[16, 16, 16] and not occ[0, 0, 0]
+    assert 0.02 < grid.binary.float().mean() < 0.2
+    r = rays(256)
+    s = grid.eval().sample(r, density_fn=sphere)
+    # Rays through the dense sphere stop within a few samples of its surface.
+    per_ray = torch.bincount(s.ray_indices, minlength=len(r)).float()
+    assert per_ray.max() < 40 and per_ray.mean() > 0
+
+
+def test_sample_pdf_concentrates_on_heavy_bin():
+    edges = torch.linspace(0, 1, 11).expand(2, 11).contiguous()
+    w = torch.zeros(2, 10)
+    w[:, 7] = 1.0
+    t = sample_pdf(edges, w, 100, deterministic=True)
+    inside = ((t >= 0.7) & (t <= 0.8)).float().mean()
+    assert inside > 0.95
+    assert (t[:, 1:] >= t[:, :-1]).all()
+
+
+def test_hierarchical_fine_samples_are_sorted_intervals():
+    sampler = HierarchicalSampler(HierarchicalSamplerConfig(n_coarse=16, n_fine=32)).train()
+    r = rays(8)
+    coarse = sampler.sample(r)
+    w = torch.rand(len(coarse))
+    fine = sampler.fine_samples(r, coarse, w)
+    per_ray = torch.bincount(fine.ray_indices, minlength=len(r))
+    assert (per_ray <= 48).all() and (per_ray > 40).all()
+    assert (fine.t_ends >= fine.t_starts).all()
+    for i in range(len(r)):
+        ts = fine.t_starts[fine.ray_indices == i]
+        assert (ts[1:] >= ts[:-1]).all()

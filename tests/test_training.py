@@ -1,0 +1,93 @@
+"""Each preset trains a few steps; a short run beats a PSNR floor; runs evaluate and render."""
+
+import json
+
+import pytest
+import torch
+
+from ppo_nerf.configs import PRESETS, RunConfig, config_from_dict, config_to_dict, preset
+from ppo_nerf.evaluation import evaluate
+from ppo_nerf.pipeline import list_checkpoints, load_run
+from ppo_nerf.render_video import render
+from ppo_nerf.training import train
+
+
+def small(cfg: RunConfig, data, steps: int) -> RunConfig:
+    cfg.data = str(data)
+    cfg.device = "cpu"
+    cfg.train.max_steps = steps
+    cfg.train.log_every = 5
+    cfg.model.ngp.grid.log2_hashmap_size = 14
+    cfg.train.target_samples_per_step = 1 << 13
+    cfg.train.initial_rays = 128
+    cfg.model.sampler.occupancy.resolution = 32
+    return cfg
+
+
+@pytest.mark.parametrize("name", ["ngp-occ", "ngp-uniform", "nerf"])
+def test_each_preset_trains_a_few_steps(tiny_scene, tmp_path, name):
+    cfg = small(preset(name), tiny_scene, 4)
+    if name == "nerf":
+        cfg.train.target_samples_per_step = 1 << 11
+        cfg.train.initial_rays = 8
+        cfg.train.min_rays = 8
+    summary = train(cfg, tmp_path / name, quiet=True)
+    assert summary["steps"] == 4
+    ckpts = list_checkpoints(tmp_path / name)
+    assert len(ckpts) == 1
+    state = torch.load(ckpts[-1], weights_only=True)
+    assert state["step"] == 4
+    saved = json.loads((tmp_path / name / "config.json").read_text())
+    assert json.loads(json.dumps(config_to_dict(config_from_dict(RunConfig, saved)))) == saved
+    assert (tmp_path / name / "train_log.jsonl").is_file()
+    assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / name).iterdir())
+
+
+def test_short_run_beats_psnr_floor_and_evaluates(tiny_scene, tmp_path):
+    cfg = small(preset("ngp-occ"), tiny_scene, 300)
+    cfg.train.checkpoint_every = 100
+    summary = train(cfg, tmp_path / "run", quiet=True)
+    assert summary["final_val_psnr"] > 20.0, summary
+
+    report = evaluate(tmp_path / "run", tmp_path / "eval" / "test.json", device="cpu", quiet=True)
+    on_disk = json.loads((tmp_path / "eval" / "test.json").read_text())
+    assert on_disk == json.loads(json.dumps(report))
+    res = report["results"]
+    for key in ("psnr", "psnr_std", "ssim", "ssim_std", "lpips", "lpips_std", "lpips_net",
+                "lpips_unavailable_reason", "samples_per_ray", "render_seconds_per_image", "peak_memory_mb"):
+        assert key in res
+    assert res["psnr"] > 19.0
+    assert 0.5 < res["ssim"] <= 1.0
+    assert res["lpips"] is not None or res["lpips_unavailable_reason"]
+    # The occupancy grid culls most of the 192 candidates on this mostly empty scene.
+    assert 0 < res["samples_per_ray"] < 100
+    assert len(report["per_image"]) == 3 and report["per_image"][0]["name"] == "r_0"
+    assert (tmp_path / "eval" / "test_images" / "r_0.png").is_file()
+    assert (tmp_path / "eval" / "test_images" / "r_0_error.png").is_file()
+
+    # keep_checkpoints=2: older ones are pruned
+    assert [p.name for p in list_checkpoints(tmp_path / "run")] == ["step-000000200.ckpt", "step-000000300.ckpt"]
+    _, model, step, _ = load_run(tmp_path / "run", torch.device("cpu"))
+    assert step == 300 and not model.training
+
+    png = render(tmp_path / "run", tmp_path / "one.png", device="cpu", c2w=" ".join(
+        str(v) for v in torch.tensor(json.loads((tmp_path / "run" / "scene.json").read_text())["first_c2w"]).flatten().tolist()),
+        width=24, height=16, fov_x=0.7, quiet=True)
+    import imageio.v2 as imageio
+
+    assert imageio.imread(png).shape == (16, 24, 3)
+    mp4 = render(tmp_path / "run", tmp_path / "orbit.mp4", device="cpu", n_frames=3, quiet=True)
+    assert mp4.stat().st_size > 1000
+
+
+def test_max_time_stops_and_saves(tiny_scene, tmp_path):
+    cfg = small(preset("ngp-uniform"), tiny_scene, 10 ** 9)
+    cfg.train.max_time = 3.0
+    summary = train(cfg, tmp_path / "run", quiet=True)
+    assert 0 < summary["steps"] < 10 ** 9
+    assert summary["train_seconds"] < 15.0
+    assert list_checkpoints(tmp_path / "run")
+
+
+def test_presets_exist():
+    assert {"ngp-occ", "ngp-uniform", "nerf"} <= set(PRESETS)
