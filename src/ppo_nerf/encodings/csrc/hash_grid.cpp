@@ -12,6 +12,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -40,7 +41,7 @@ std::vector<Level> make_levels(const torch::Tensor& meta) {
 }
 
 // Row indices (into the flat table) and trilinear weights of the 8 corners of one point.
-template <typename scalar_t>
+template <typename scalar_t, bool kDense>
 inline void corners(const scalar_t* xp, const Level& lv, int64_t* idx, scalar_t* w) {
   int64_t c[3];
   scalar_t f[3];
@@ -58,7 +59,7 @@ inline void corners(const scalar_t* xp, const Level& lv, int64_t* idx, scalar_t*
   const scalar_t wx[2] = {scalar_t(1) - f[0], f[0]};
   const scalar_t wy[2] = {scalar_t(1) - f[1], f[1]};
   const scalar_t wz[2] = {scalar_t(1) - f[2], f[2]};
-  if (lv.dense) {
+  if (kDense) {
     const int64_t s1 = lv.res + 1, s2 = s1 * s1;
     const int64_t bx = c[0] + lv.offset, by = c[1] * s1, bz = c[2] * s2;
     for (int k = 0; k < 8; ++k) {
@@ -101,11 +102,14 @@ void forward_impl(const scalar_t* x, const scalar_t* table, scalar_t* out, int64
   const int64_t F = FT > 0 ? FT : n_feat;
   for_each_level(n_levels, [&](int64_t l) {
     const Level lv = levels[l];
+    // the dense/hashed branch is hoisted out of the point loop (kDense is a template flag)
+    auto run = [&](auto dense_tag) {
+    constexpr bool kDense = decltype(dense_tag)::value;
     int64_t idx[kAhead][8];
     scalar_t w[kAhead][8];
     auto stage = [&](int64_t j) {
       const int64_t s = j & (kAhead - 1);
-      corners<scalar_t>(x + 3 * j, lv, idx[s], w[s]);
+      corners<scalar_t, kDense>(x + 3 * j, lv, idx[s], w[s]);
       for (int k = 0; k < 8; ++k) __builtin_prefetch(table + idx[s][k] * F, 0, 1);
     };
     for (int64_t j = 0; j < std::min(n, kAhead); ++j) stage(j);
@@ -129,6 +133,8 @@ void forward_impl(const scalar_t* x, const scalar_t* table, scalar_t* out, int64
       }
       if (i + kAhead < n) stage(i + kAhead);
     }
+    };
+    if (lv.dense) run(std::true_type{}); else run(std::false_type{});
   });
 }
 
@@ -142,11 +148,13 @@ void backward_impl(const scalar_t* x, const scalar_t* grad_out, scalar_t* grad_t
     // each thread zeroes its own levels' rows first: no separate pass over the whole
     // gradient, and the level's rows are warm in this core's cache for the scatter
     std::memset(grad_table + lv.offset * F, 0, sizeof(scalar_t) * lv.size * F);
+    auto run = [&](auto dense_tag) {
+    constexpr bool kDense = decltype(dense_tag)::value;
     int64_t idx[kAhead][8];
     scalar_t w[kAhead][8];
     auto stage = [&](int64_t j) {
       const int64_t s = j & (kAhead - 1);
-      corners<scalar_t>(x + 3 * j, lv, idx[s], w[s]);
+      corners<scalar_t, kDense>(x + 3 * j, lv, idx[s], w[s]);
       for (int k = 0; k < 8; ++k) __builtin_prefetch(grad_table + idx[s][k] * F, 1, 1);
     };
     for (int64_t j = 0; j < std::min(n, kAhead); ++j) stage(j);
@@ -163,6 +171,8 @@ void backward_impl(const scalar_t* x, const scalar_t* grad_out, scalar_t* grad_t
       }
       if (i + kAhead < n) stage(i + kAhead);
     }
+    };
+    if (lv.dense) run(std::true_type{}); else run(std::false_type{});
   });
 }
 
