@@ -23,10 +23,10 @@ import sys
 import time
 from pathlib import Path
 
-# Large tensors (table gradients, Adam moments) are re-allocated every step; without
-# transparent huge pages the page faults alone cost ~50 ms per step on CPU. torch reads this
-# flag once, at import; pass THP_MEM_ALLOC_ENABLE=0 to measure without it.
-os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
+# Stock torch by default. Large tensors (the reference's 128 table-sized gradients) are
+# re-allocated every step and page faults cost it dearly; THP_MEM_ALLOC_ENABLE=1 (read by torch
+# once, at import) makes torch use transparent huge pages and roughly halves the reference's
+# time while barely changing the fast path: docs/hash_grid.md reports both.
 
 import torch  # noqa: E402
 

@@ -1,0 +1,107 @@
+"""The PPO sampler inside the model: masked rendering, training end to end."""
+
+import json
+
+import pytest
+import torch
+
+from ppo_nerf.configs import preset
+from ppo_nerf.evaluation import evaluate
+from ppo_nerf.fields.ngp import NGPField, NGPFieldConfig
+from ppo_nerf.encodings.hash_grid import HashGridConfig
+from ppo_nerf.models import NGPModel
+from ppo_nerf.rays import make_ray_bundle
+from ppo_nerf.samplers.ppo import PPOSampler, PPOSamplerConfig
+from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
+from ppo_nerf.training import train
+
+AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
+
+
+def toy_rays(n=64):
+    g = torch.Generator().manual_seed(0)
+    o = torch.randn(n, 3, generator=g)
+    o = 4 * o / o.norm(dim=-1, keepdim=True)
+    d = -o + 0.3 * torch.randn(n, 3, generator=g)
+    return make_ray_bundle(o, d / d.norm(dim=-1, keepdim=True), AABB)
+
+
+def field():
+    torch.manual_seed(0)
+    f = NGPField(NGPFieldConfig(grid=HashGridConfig(log2_hashmap_size=12, max_resolution=64), density_bias=2.0), AABB)
+    with torch.no_grad():
+        f.encoding.params.uniform_(-1, 1)  # a non-trivial scene
+    return f
+
+
+def ppo_sampler(rate):
+    cfg = PPOSamplerConfig(occupancy_gate=False, occupancy_state=False, init_rate=rate)
+    return PPOSampler(cfg, AABB)
+
+
+def test_all_ones_mask_equals_unmasked_rendering():
+    f = field()
+    rays = toy_rays()
+    bg = torch.tensor([0.2, 0.3, 0.4])
+    ref = NGPModel(f, UniformSampler(UniformSamplerConfig())).eval().render_rays(rays, bg)
+    out = NGPModel(f, ppo_sampler(1 - 1e-6)).eval().render_rays(rays, bg)
+    assert torch.allclose(out["rgb"], ref["rgb"], atol=1e-6)
+    assert torch.equal(out["samples_per_ray"], ref["samples_per_ray"])
+    assert ref["opacity"].mean() > 0.1  # the toy field is not empty
+
+
+def test_all_zero_mask_gives_background():
+    rays = toy_rays()
+    bg = torch.tensor([0.2, 0.3, 0.4])
+    out = NGPModel(field(), ppo_sampler(1e-6)).eval().render_rays(rays, bg)
+    assert torch.allclose(out["rgb"], bg.expand(len(rays), 3))
+    assert int(out["samples_per_ray"].sum()) == 0
+
+
+def test_training_mode_samples_and_updates():
+    f = field()
+    sampler = PPOSampler(PPOSamplerConfig(rollout_rays=32, explore_start=0.5), AABB)
+    model = NGPModel(f, sampler).train()
+    rays = toy_rays()
+    bg = torch.rand(len(rays), 3)
+    out = model.render_rays(rays, bg)
+    assert out["samples_per_ray"].sum() > 0
+    before = [p.clone() for p in sampler.actor.parameters()]
+    stats = model.update(1, rays=rays, out=out, target=torch.rand(len(rays), 3), background=bg, progress=0.5)
+    for key in ("ppo/policy_loss", "ppo/value_loss", "ppo/entropy", "ppo/approx_kl", "ppo/clipfrac",
+                "ppo/explained_variance", "ppo/mean_reward", "ppo/samples_per_ray"):
+        assert key in stats, key
+    assert any(not torch.equal(a, b) for a, b in zip(before, sampler.actor.parameters()))
+    assert stats["ppo/explore_fraction"] == pytest.approx(0.25)
+
+
+@pytest.mark.parametrize("name", ["ppo-nerf", "ppo-nerf-paper"])
+def test_ppo_presets_train_a_few_steps(tiny_scene, tmp_path, name):
+    cfg = preset(name)
+    cfg.data, cfg.device = str(tiny_scene), "cpu"
+    cfg.train.max_steps = 3
+    cfg.model.ngp.grid.log2_hashmap_size = 14
+    cfg.model.sampler.ppo.occupancy.resolution = 32
+    cfg.model.sampler.ppo.rollout_rays = 64
+    cfg.train.target_samples_per_step = 1 << 12
+    cfg.train.initial_rays = 64
+    summary = train(cfg, tmp_path / name, quiet=True)
+    assert summary["steps"] == 3
+
+
+def test_short_ppo_run_samples_less_than_uniform_above_psnr_floor(tiny_scene, tmp_path):
+    cfg = preset("ppo-nerf")
+    cfg.data, cfg.device = str(tiny_scene), "cpu"
+    cfg.train.max_steps = 300
+    cfg.model.ngp.grid.log2_hashmap_size = 14
+    cfg.model.sampler.ppo.occupancy.resolution = 32
+    cfg.model.sampler.ppo.rollout_rays = 256
+    cfg.train.target_samples_per_step = 1 << 13
+    cfg.train.initial_rays = 128
+    train(cfg, tmp_path / "run", quiet=True)
+    report = evaluate(tmp_path / "run", tmp_path / "eval.json", device="cpu", quiet=True, save_images=False)
+    res = report["results"]
+    assert res["samples_per_ray"] < 0.5 * 192, res
+    assert res["psnr"] > 18.0, res
+    log = [json.loads(l) for l in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
+    assert any("ppo/approx_kl" in r for r in log)

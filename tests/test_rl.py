@@ -1,0 +1,116 @@
+"""Rewards, Bernoulli policy maths, counterfactual flips and the PPO update on a toy bandit."""
+
+import pytest
+import torch
+from torch import nn
+
+from ppo_nerf.rl.bernoulli import bernoulli_entropy, bernoulli_log_prob, bernoulli_sample
+from ppo_nerf.rl.counterfactual import composite_dense, flip_rewards, flip_rewards_reference
+from ppo_nerf.rl.ppo import PPOConfig, Rollout, ppo_update
+from ppo_nerf.rl.rewards import additive_reward, paper_reward
+
+
+def test_paper_reward_hand_computed():
+    mse = torch.tensor([0.0004, 0.0006, 0.0123, 0.0, 0.0015])
+    s = torch.tensor([0.5, 0.5, 0.25, 1.0, 0.1])
+    r = paper_reward(mse, s, alpha=1000.0, beta=10.0)
+    # round(-0.0004, 3) = -0.0 -> R_v = 0 whatever S is; round(-0.0006, 3) = -0.001 -> R_v = -1
+    # R = R_v + 10 * R_v * S
+    expected = torch.tensor([0.0, -1.0 - 10 * 1.0 * 0.5, -12.0 - 10 * 12.0 * 0.25, 0.0, -2.0 - 10 * 2.0 * 0.1])
+    assert torch.allclose(r, expected)
+
+
+def test_paper_reward_all_skip_and_all_sample_tie_where_background_is_right():
+    assert paper_reward(torch.tensor(0.0), torch.tensor(0.0)) == paper_reward(torch.tensor(0.0), torch.tensor(1.0)) == 0
+
+
+def test_additive_reward_hand_computed():
+    r = additive_reward(torch.tensor([0.0004, 0.0]), torch.tensor([0.5, 16 / 192]), alpha=1000.0, cost=10.0)
+    assert torch.allclose(r, torch.tensor([-0.4 - 5.0, -10.0 * 16 / 192]))
+
+
+def test_bernoulli_matches_torch_distributions():
+    torch.manual_seed(0)
+    logits = torch.randn(50, 192) * 3
+    bits = torch.rand(50, 192) < 0.5
+    ref = torch.distributions.Bernoulli(logits=logits)
+    assert torch.allclose(bernoulli_log_prob(logits, bits), ref.log_prob(bits.float()), atol=1e-5)
+    assert torch.allclose(bernoulli_entropy(logits), ref.entropy(), atol=1e-5)
+    # extreme logits stay finite
+    big = torch.tensor([40.0, -40.0])
+    assert torch.isfinite(bernoulli_log_prob(big, torch.tensor([False, True]))).all()
+    assert torch.isfinite(bernoulli_entropy(big)).all()
+    freq = bernoulli_sample(torch.full((20000,), 1.0)).float().mean()
+    assert abs(freq - torch.sigmoid(torch.tensor(1.0))) < 0.02
+
+
+def test_flip_rewards_match_brute_force():
+    torch.manual_seed(1)
+    r, k = 6, 24
+    alphas = torch.rand(r, k) ** 3
+    rgbs = torch.rand(r, k, 3)
+    mask = torch.rand(r, k) < 0.5
+    bg = torch.rand(r, 3)
+    target = torch.rand(r, 3)
+    for fn in (lambda m, s: additive_reward(m, s, cost=10.0), lambda m, s: -1000 * m - 3 * s):
+        a, b = flip_rewards(alphas, rgbs, mask, bg, target, fn, k)
+        ra, rb = flip_rewards_reference(alphas, rgbs, mask, bg, target, fn, k)
+        assert torch.allclose(a, ra, atol=1e-4) and torch.allclose(b, rb, atol=1e-4)
+
+
+def test_composite_dense_all_ones_and_all_zero_mask():
+    alphas = torch.rand(3, 10)
+    rgbs = torch.rand(3, 10, 3)
+    bg = torch.tensor([0.3, 0.6, 0.9]).expand(3, 3)
+    assert torch.allclose(composite_dense(alphas, rgbs, torch.zeros(3, 10), bg), bg)
+
+
+class BitPolicy(nn.Module):
+    """State-independent logits: the toy bandit's policy."""
+
+    def __init__(self, k):
+        super().__init__()
+        self.logits = nn.Parameter(torch.zeros(k))
+        self.v = nn.Parameter(torch.zeros(1))
+
+    def actor(self, states):
+        return self.logits.expand(states.shape[0], -1)
+
+    def critic(self, states):
+        return self.v.expand(states.shape[0])
+
+
+@pytest.mark.parametrize("advantage", ["ray", "counterfactual"])
+def test_ppo_learns_toy_bandit_best_mask(advantage):
+    """Reward for sampling exactly intervals 10-20 of 32: PPO must converge to that mask."""
+    torch.manual_seed(0)
+    k = 32
+    best = torch.zeros(k, dtype=torch.bool)
+    best[10:21] = True
+
+    def reward(bits):  # (R, K) -> (R,): minus the number of wrong bits
+        return -(bits != best).float().sum(-1)
+
+    pol = BitPolicy(k)
+    opt = torch.optim.Adam(pol.parameters(), lr=0.05)
+    cfg = PPOConfig(entropy_coef=0.0, target_kl=0.0)
+    states = torch.zeros(256, 1)
+    for _ in range(60):
+        with torch.no_grad():
+            logits = pol.actor(states)
+            bits = bernoulli_sample(logits)
+            old_lp = bernoulli_log_prob(logits, bits)
+            r = reward(bits)
+            v = pol.critic(states)
+            if advantage == "ray":
+                adv = (r - v)[:, None].expand(-1, k).contiguous()
+            else:
+                flipped = torch.stack([reward(torch.cat([bits[:, :i], ~bits[:, i:i + 1], bits[:, i + 1:]], 1))
+                                       for i in range(k)], 1)
+                adv = r[:, None] - flipped
+        batch = Rollout(states, bits, old_lp, torch.ones_like(bits), adv, r, v)
+        stats = ppo_update(pol.actor, pol.critic, list(pol.parameters()), opt, batch, cfg)
+    greedy = torch.sigmoid(pol.logits) > 0.5
+    assert torch.equal(greedy, best)
+    assert set(stats) >= {"ppo/policy_loss", "ppo/value_loss", "ppo/entropy", "ppo/approx_kl", "ppo/clipfrac",
+                          "ppo/explained_variance"}
