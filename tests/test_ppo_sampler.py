@@ -35,7 +35,7 @@ def field():
 
 
 def ppo_sampler(rate):
-    cfg = PPOSamplerConfig(occupancy_gate=False, occupancy_state=False, init_rate=rate)
+    cfg = PPOSamplerConfig(occupancy_gate=False, occupancy_state="none", init_rate=rate)
     return PPOSampler(cfg, AABB)
 
 

@@ -48,8 +48,10 @@ class PPOSamplerConfig:
     """Fourier-feature frequencies L of the ray origin (Table 1: 10)."""
     dir_freqs: int = 4
     """Fourier-feature frequencies L of the ray direction (Table 1: 4)."""
-    occupancy_state: bool = True
-    """Add the occupancy grid's bits at the 192 interval midpoints to the state (beyond the paper)."""
+    occupancy_state: str = "alpha"
+    """Extra state beyond the paper's, read from the occupancy grid at the 192 interval midpoints:
+    "none" (the paper's state), "bits" (occupied or not) or "alpha" (the grid's EMA opacity of the
+    cell, a coarse density estimate)."""
     occupancy_gate: bool = True
     """Never sample an interval whose midpoint lies in an empty grid cell (its bit is then not a decision)."""
     hidden_dim: int = 128
@@ -84,6 +86,10 @@ class PPOSamplerConfig:
     """...over this fraction of the training budget (steps or time)."""
     explore_sampler: str = "occupancy"
     """Policy-independent sampler of the exploration rays: "occupancy" or "uniform"."""
+    field_mask: str = "greedy"
+    """Which mask the field trains on for policy rays: "greedy" (probability > threshold, what
+    inference renders) or "sampled" (the stochastic action itself, as in the paper's loop). The
+    PPO reward always scores the sampled action, from the rollout's full evaluation."""
     early_termination: float = 0.0
     """At inference, drop intervals behind transmittance below this (0: the mask alone decides)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -113,13 +119,17 @@ class PPOSampler(Sampler):
         super().__init__()
         if cfg.reward not in REWARDS:
             raise ValueError(f"unknown reward {cfg.reward!r}: choose one of {', '.join(REWARDS)}")
+        if cfg.field_mask not in ("greedy", "sampled"):
+            raise ValueError(f"unknown field_mask {cfg.field_mask!r}: greedy or sampled")
         if cfg.advantage not in ("counterfactual", "ray"):
             raise ValueError(f"unknown advantage {cfg.advantage!r}: counterfactual or ray")
         self.cfg = cfg
         self.register_buffer("aabb", aabb.clone().float())
-        self.uses_grid = cfg.occupancy_state or cfg.occupancy_gate or cfg.explore_sampler == "occupancy"
+        if cfg.occupancy_state not in ("none", "bits", "alpha"):
+            raise ValueError(f"unknown occupancy_state {cfg.occupancy_state!r}: none, bits or alpha")
+        self.uses_grid = cfg.occupancy_state != "none" or cfg.occupancy_gate or cfg.explore_sampler == "occupancy"
         self.grid = OccupancyGridSampler(cfg.occupancy, aabb)
-        self.state_dim = 3 * (1 + 2 * cfg.pos_freqs) + 3 * (1 + 2 * cfg.dir_freqs) + (cfg.n_bins if cfg.occupancy_state else 0)
+        self.state_dim = 3 * (1 + 2 * cfg.pos_freqs) + 3 * (1 + 2 * cfg.dir_freqs) + (cfg.n_bins if cfg.occupancy_state != "none" else 0)
         self.actor = _mlp(self.state_dim, cfg.hidden_dim, cfg.hidden_layers, cfg.n_bins, 0.01)
         with torch.no_grad():
             self.actor[-1].bias.fill_(math.log(cfg.init_rate / (1 - cfg.init_rate)))
@@ -130,26 +140,31 @@ class PPOSampler(Sampler):
         self._rollout: Optional[dict] = None
 
     # ------------------------------------------------------------------ state and policy
-    def bins(self, rays: RayBundle, jitter: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """t_starts, t_ends (R, K); valid (R, K) intervals of positive length; occupied (R, K) grid bits."""
+    def bins(self, rays: RayBundle, jitter: bool) -> tuple[torch.Tensor, ...]:
+        """t_starts, t_ends (R, K); valid (R, K) intervals of positive length; occupied (R, K) grid
+        bits; grid_alpha (R, K) the grid's EMA opacity at each midpoint (zeros without a grid)."""
         starts, ends = uniform_bins(rays, self.cfg.n_bins, jitter)
         valid = ends > starts
         if self.uses_grid:
             mid = 0.5 * (starts + ends)
             pts = rays.origins[:, None, :] + rays.directions[:, None, :] * mid[..., None]
-            occupied = self.grid.occupied(pts.reshape(-1, 3)).view_as(starts) & valid
+            cells = self.grid.cell_index(pts.reshape(-1, 3))
+            occupied = self.grid.binary[cells].view_as(starts) & valid
+            grid_alpha = torch.where(valid, self.grid.occs[cells].view_as(starts), torch.zeros_like(starts))
         else:
-            occupied = valid
-        return starts, ends, valid, occupied
+            occupied, grid_alpha = valid, torch.zeros_like(starts)
+        return starts, ends, valid, occupied, grid_alpha
 
-    def states(self, rays: RayBundle, occupied: torch.Tensor) -> torch.Tensor:
-        """Policy input (R, D): Fourier(origin, L=10), Fourier(direction, L=4)[, occupancy bits]."""
+    def states(self, rays: RayBundle, occupied: torch.Tensor, grid_alpha: torch.Tensor) -> torch.Tensor:
+        """Policy input (R, D): Fourier(origin, L=10), Fourier(direction, L=4)[, grid bits or alphas]."""
         centre = 0.5 * (self.aabb[0] + self.aabb[1])
         half = 0.5 * (self.aabb[1] - self.aabb[0]).max()
         parts = [frequency_encode((rays.origins - centre) / half, self.cfg.pos_freqs),
                  frequency_encode(rays.directions, self.cfg.dir_freqs)]
-        if self.cfg.occupancy_state:
+        if self.cfg.occupancy_state == "bits":
             parts.append(occupied.float())
+        elif self.cfg.occupancy_state == "alpha":
+            parts.append(grid_alpha.clamp(0.0, 1.0))
         return torch.cat(parts, -1)
 
     def logits(self, states: torch.Tensor) -> torch.Tensor:
@@ -164,8 +179,8 @@ class PPOSampler(Sampler):
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
     def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
-        starts, ends, valid, occupied = self.bins(rays, self.training)
-        states = self.states(rays, occupied)
+        starts, ends, valid, occupied, grid_alpha = self.bins(rays, self.training)
+        states = self.states(rays, occupied, grid_alpha)
         logits = self.logits(states)
         allowed = self.decidable(valid, occupied)
         if not self.training:
@@ -177,10 +192,12 @@ class PPOSampler(Sampler):
             return samples
 
         bits = bernoulli_sample(logits)
+        greedy = torch.sigmoid(logits) > self.cfg.threshold
         n = len(rays)
         explore = torch.rand(n, device=logits.device) < self.explore_fraction  # (R,)
         explore_keep = occupied if self.cfg.explore_sampler == "occupancy" else valid
-        keep = torch.where(explore[:, None], explore_keep, bits & allowed)
+        policy_keep = (greedy if self.cfg.field_mask == "greedy" else bits) & allowed
+        keep = torch.where(explore[:, None], explore_keep, policy_keep)
         samples = pack_dense(starts, ends, keep)
         if (self.cfg.explore_sampler == "occupancy" and self.grid.cfg.early_termination > 0 and density_fn is not None
                 and explore.any() and len(samples) > 0):
@@ -196,7 +213,7 @@ class PPOSampler(Sampler):
                          "ends": ends[:m], "allowed": allowed[:m],
                          "log_prob": bernoulli_log_prob(logits[:m], bits[:m]),
                          "policy_spr": float((bits & allowed).float().sum(1).mean()),
-                         "greedy_spr": float(((torch.sigmoid(logits) > self.cfg.threshold) & allowed).float().sum(1).mean())}
+                         "greedy_spr": float((greedy & allowed).float().sum(1).mean())}
         return samples
 
     # ------------------------------------------------------------------ learning
