@@ -1,0 +1,101 @@
+"""The command line: user mistakes give one clear line and a non-zero exit, never a traceback."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from ppo_nerf.cli import main
+
+
+def run_cli(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def one_line_error(err: str) -> str:
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_python_m_ppo_nerf_help():
+    r = subprocess.run([sys.executable, "-m", "ppo_nerf", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0
+    for cmd in ("make-scene", "train", "eval", "render", "demo"):
+        assert cmd in r.stdout
+
+
+def test_missing_dataset(capsys, tmp_path):
+    code, _, err = run_cli(capsys, "train", "--data", str(tmp_path / "nope"), "--preset", "ngp-occ",
+                           "--output", str(tmp_path / "run"))
+    assert code != 0
+    assert "nope" in one_line_error(err)
+
+
+def test_eval_missing_run(capsys, tmp_path):
+    code, _, err = run_cli(capsys, "eval", "--run", str(tmp_path / "norun"), "--output", str(tmp_path / "m.json"))
+    assert code != 0 and "norun" in one_line_error(err)
+
+
+@pytest.fixture
+def trained_run(tiny_scene, tmp_path, capsys):
+    run = tmp_path / "run"
+    code = main(["train", "--data", str(tiny_scene), "--preset", "ngp-uniform", "--max-steps", "2", "--device", "cpu",
+                 "--output", str(run)])
+    assert code == 0
+    capsys.readouterr()  # the training log is not part of what the tests read
+    return run
+
+
+def test_corrupt_checkpoint_named_in_error(capsys, trained_run, tmp_path):
+    ckpt = sorted((trained_run / "checkpoints").glob("*.ckpt"))[-1]
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(data[: len(data) // 3])  # truncated
+    code, _, err = run_cli(capsys, "eval", "--run", str(trained_run), "--output", str(tmp_path / "m.json"), "--device", "cpu")
+    line = one_line_error(err)
+    assert code != 0 and ckpt.name in line and "corrupt" in line
+
+
+def test_malformed_config_named_in_error(capsys, trained_run, tmp_path):
+    (trained_run / "config.json").write_text("{ not json")
+    code, _, err = run_cli(capsys, "render", "--run", str(trained_run), "--output", str(tmp_path / "x.png"))
+    line = one_line_error(err)
+    assert code != 0 and "config.json" in line and "line 1" in line
+
+
+def test_train_refuses_to_overwrite_a_run(capsys, trained_run, tiny_scene):
+    before = {p.name: p.stat().st_mtime for p in (trained_run / "checkpoints").iterdir()}
+    code, _, err = run_cli(capsys, "train", "--data", str(tiny_scene), "--preset", "ngp-uniform", "--max-steps", "1",
+                           "--output", str(trained_run))
+    assert code != 0 and "--overwrite" in one_line_error(err)
+    assert {p.name: p.stat().st_mtime for p in (trained_run / "checkpoints").iterdir()} == before
+
+
+@pytest.mark.parametrize("c2w,words", [("1 2 3", "16"), ("a b c d e f g h i j k l m n o p", "16"),
+                                       (" ".join(["nan"] * 16), "finite")])
+def test_bad_camera_flags(capsys, trained_run, tmp_path, c2w, words):
+    code, _, err = run_cli(capsys, "render", "--run", str(trained_run), "--output", str(tmp_path / "x.png"),
+                           "--c2w", c2w, "--device", "cpu")
+    assert code != 0 and words in one_line_error(err)
+
+
+def test_render_unknown_suffix(capsys, trained_run, tmp_path):
+    code, _, err = run_cli(capsys, "render", "--run", str(trained_run), "--output", str(tmp_path / "x.txt"))
+    assert code != 0 and ".txt" in one_line_error(err)
+
+
+def test_cuda_requested_without_cuda(capsys, tiny_scene, tmp_path):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    code, _, err = run_cli(capsys, "train", "--data", str(tiny_scene), "--preset", "ngp-occ", "--device", "cuda",
+                           "--output", str(tmp_path / "run"))
+    assert code != 0 and "CUDA" in one_line_error(err)
+
+
+def test_make_scene_cli(capsys, tmp_path):
+    code, out, _ = run_cli(capsys, "make-scene", "--output", str(tmp_path / "s"), "--resolution", "16", "--views", "4")
+    assert code == 0 and (tmp_path / "s" / "transforms_train.json").is_file()
