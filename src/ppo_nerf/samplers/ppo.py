@@ -68,8 +68,9 @@ class PPOSamplerConfig:
     """Rendering-fidelity weight alpha (Table 1: 1000)."""
     beta: float = 10.0
     """Sampling-efficiency weight beta of the paper's reward (Table 1: 10)."""
-    cost: float = 10.0
-    """Cost per unit sampling ratio of the additive reward: each sampled interval costs cost/192."""
+    cost: float = 3.0
+    """Cost per unit sampling ratio of the additive reward: each sampled interval costs cost/192
+    (docs/ppo.md: 3 beat 5 and 10 on lego)."""
     advantage: str = "counterfactual"
     """"counterfactual": per-bit R(m) - R(m with the bit flipped); "ray": R - V(s) for every bit."""
     rollout_rays: int = 1024
