@@ -169,7 +169,7 @@ def make_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("demo", help="make a scene, train, evaluate and render, end to end")
     s.add_argument("--output", default="outputs/demo", help="folder for everything the demo writes")
-    s.add_argument("--preset", default="ngp-occ", choices=sorted(PRESETS))
+    s.add_argument("--preset", default="ppo-nerf", choices=sorted(PRESETS), help="method (default: ppo-nerf)")
     s.add_argument("--max-time", type=_positive_float, default=120.0, help="training seconds")
     s.add_argument("--resolution", type=_positive_int, default=64)
     s.add_argument("--device", default="auto", help=device_help)
