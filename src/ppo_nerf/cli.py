@@ -86,6 +86,21 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from ppo_nerf.bench import bench
+
+    results = bench(args.data, args.presets, args.output, downscale=args.downscale, max_time=args.max_time,
+                    max_steps=args.max_steps, eval_views=args.eval_views, device=args.device, seed=args.seed,
+                    command=["ppo-nerf"] + list(sys.argv[1:] if args.argv is None else args.argv),
+                    figures=not args.no_figures)
+    failed = [r["preset"] for r in results["presets"] if r.get("error")]
+    if failed:
+        print(f"ppo-nerf bench: {len(failed)} of {len(results['presets'])} presets failed: {', '.join(failed)} "
+              f"(see {Path(args.output) / 'results.json'})", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_demo(args) -> int:
     from ppo_nerf.configs import preset
     from ppo_nerf.data.scene_generator import make_scene
@@ -167,6 +182,21 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", default="auto", help=device_help)
     s.set_defaults(func=cmd_render)
 
+    s = sub.add_parser("bench", help="train and evaluate presets side by side; tables and figures")
+    s.add_argument("--data", required=True, help="dataset folder (Blender or instant-ngp transforms)")
+    s.add_argument("--presets", default="ngp-uniform,ngp-occ,ppo-nerf,nerf",
+                   help=f"comma-separated presets ({', '.join(sorted(PRESETS))})")
+    s.add_argument("--downscale", type=_positive_int, default=1, help="integer image downscale")
+    budget = s.add_mutually_exclusive_group()
+    budget.add_argument("--max-time", type=_positive_float, default=None, help="training seconds per preset")
+    budget.add_argument("--max-steps", type=_positive_int, default=None, help="training steps per preset")
+    s.add_argument("--eval-views", type=_positive_int, default=None, help="evaluate only the first K test views")
+    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-figures", action="store_true", help="write results.json and results.md only")
+    s.add_argument("--output", required=True, help="folder for results.json, results.md, figures/ and runs/")
+    s.set_defaults(func=cmd_bench)
+
     s = sub.add_parser("demo", help="make a scene, train, evaluate and render, end to end")
     s.add_argument("--output", default="outputs/demo", help="folder for everything the demo writes")
     s.add_argument("--preset", default="ppo-nerf", choices=sorted(PRESETS), help="method (default: ppo-nerf)")
@@ -180,6 +210,7 @@ def make_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
+    args.argv = None if argv is None else list(argv)
     try:
         return args.func(args)
     except PPONeRFError as e:
