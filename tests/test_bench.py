@@ -90,7 +90,7 @@ def test_bench_end_to_end(benched):
     text = "\n".join(lines)
     assert "[1/3] ngp-uniform: training" in text and "[3/3] ppo-nerf: test PSNR" in text
     assert "elapsed" in text  # the progress lines polled from train_log.jsonl
-    assert "preset" in lines[-3] or any(l.startswith("preset ") for l in lines)  # the summary table
+    assert any(l.startswith("preset ") and "ngp-occ" in l for l in lines)  # the summary table at the end
 
 
 def test_unknown_preset_fails_before_anything(scene, tmp_path, capsys):
@@ -203,3 +203,17 @@ def test_figures_on_synthetic_results(scene, tmp_path):
     assert sorted(p.name for p in made) == sorted(FIGURES)
     for p in made:
         check_png(p)
+
+
+def test_without_matplotlib_figures_are_skipped_with_one_line(scene, tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    res = synthetic_results(scene, tmp_path)
+    lines = []
+    B._finish(res, tmp_path, 0.0, figures=True, print_fn=lines.append)
+    skipped = [l for l in lines if l.startswith("figures skipped:")]
+    assert len(skipped) == 1 and "matplotlib" in skipped[0]
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk["figures"] == [] and "matplotlib" in on_disk["figures_skipped"]
+    assert "## Table 3" in (tmp_path / "results.md").read_text()

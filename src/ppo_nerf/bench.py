@@ -258,14 +258,17 @@ def run_child(cmd: list[str], log_path: Path, on_poll: Optional[Callable[[float]
                     next_poll = now + poll_seconds
                 time.sleep(min(0.2, poll_seconds))
         except BaseException:
-            # Interrupted: let the child save what it has (a trainer saves its last step on SIGINT).
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
+            # Interrupted. A Ctrl-C in the terminal reached the child too, and a trainer saves its last
+            # step on SIGINT: give it time to do so, then ask once more, then kill it.
+            for action, wait in ((None, 10), (signal.SIGINT, 60), (signal.SIGKILL, None)):
+                if proc.poll() is not None:
+                    break
+                if action is not None:
+                    proc.send_signal(action)
                 try:
-                    proc.wait(timeout=60)
+                    proc.wait(timeout=wait)
                 except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+                    pass
             raise
     return ChildResult(proc.returncode, time.perf_counter() - t0, max_rss)
 
@@ -389,20 +392,24 @@ def bench(data: str | Path, presets: str | Sequence[str], output: str | Path, do
             if max_steps is not None:
                 cmd += ["--max-steps", str(max_steps)]
             print_fn(f"{tag}: training ({time.perf_counter() - t_start:.0f} s since start)")
-            seen = {"key": None}
+            seen = {"val": None, "printed": -1e9}
+            goal = f"/{max_time:g} s" if max_time is not None else ""
+            step_goal = f"/{max_steps}" if max_steps is not None else ""
 
-            def progress(elapsed: float, tag=tag, run_dir=run_dir, seen=seen) -> None:
+            def progress(elapsed: float, tag=tag, run_dir=run_dir, seen=seen, goal=goal, step_goal=step_goal) -> None:
+                # One line per new validation PSNR in the child's log, else a heartbeat every 30 s.
                 log = read_jsonl(run_dir / "train_log.jsonl")
                 steps = [r for r in log if "step" in r and "loss" in r]
                 vals = [r for r in log if "val_psnr" in r]
-                key = (steps[-1]["step"] if steps else None, vals[-1]["step"] if vals else None)
-                if key == seen["key"]:
-                    return  # nothing new since the last line
-                seen["key"] = key
-                stxt = f"step {steps[-1]['step']}, train PSNR {steps[-1]['psnr']:.2f} dB" if steps else "starting"
+                val_key = vals[-1]["step"] if vals else None
+                if val_key == seen["val"] and elapsed - seen["printed"] < 30:
+                    return
+                seen.update(val=val_key, printed=elapsed)
+                stxt = (f"step {steps[-1]['step']}{step_goal}, train PSNR {steps[-1]['psnr']:.2f} dB" if steps
+                        else "starting")
                 vtxt = (f"val PSNR {vals[-1]['val_psnr']:.2f} dB at {vals[-1]['time']:.0f} s" if vals
                         else "no validation yet")
-                print_fn(f"{tag}: {elapsed:.0f} s elapsed, {stxt}, {vtxt}")
+                print_fn(f"{tag}: {elapsed:.0f}{goal} s elapsed, {stxt}, {vtxt}")
 
             child = run_child(cmd, run_dir / "train.log", on_poll=progress, poll_seconds=poll_seconds, env=env)
             summary_path = run_dir / "train_summary.json"
@@ -438,7 +445,20 @@ def bench(data: str | Path, presets: str | Sequence[str], output: str | Path, do
                 cmd += ["--max-views", str(eval_views)]
             print_fn(f"{tag}: evaluating on the test split"
                      + (f" (first {eval_views} views)" if eval_views is not None else ""))
-            child = run_child(cmd, run_dir / "eval.log", poll_seconds=poll_seconds, env=env)
+            eval_seen = {"printed": 0.0}
+
+            def eval_progress(elapsed: float, tag=tag, run_dir=run_dir, seen=eval_seen) -> None:
+                if elapsed - seen["printed"] < 30:
+                    return
+                seen["printed"] = elapsed
+                try:
+                    done = sum(1 for l in (run_dir / "eval.log").read_text(errors="replace").splitlines()
+                               if l.startswith("  ") and ": PSNR " in l)
+                except OSError:
+                    done = 0
+                print_fn(f"{tag}: evaluating, {elapsed:.0f} s elapsed, {done} views rendered")
+
+            child = run_child(cmd, run_dir / "eval.log", on_poll=eval_progress, poll_seconds=poll_seconds, env=env)
             if child.returncode != 0 or not eval_json.is_file():
                 err = _last_error_line(run_dir / "eval.log") or "no output"
                 rec.update(status="failed", failed_stage="eval",
@@ -455,7 +475,8 @@ def bench(data: str | Path, presets: str | Sequence[str], output: str | Path, do
     except KeyboardInterrupt:
         for rec in results["presets"]:
             if rec["status"] not in ("ok", "failed"):
-                rec.update(status="failed", failed_stage=rec["status"], error="interrupted")
+                stage = {"pending": "not started", "training": "train", "evaluating": "eval"}.get(rec["status"])
+                rec.update(status="failed", failed_stage=stage, error="interrupted")
         _finish(results, out, t_start, figures=False, print_fn=print_fn, skipped="interrupted")
         raise
     _finish(results, out, t_start, figures=figures, print_fn=print_fn)
@@ -466,6 +487,9 @@ def _finish(results: dict, out: Path, t_start: float, figures: bool, print_fn: C
             skipped: str = "not asked for (--no-figures)") -> None:
     results["finished_at"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
     results["wall_seconds"] = time.perf_counter() - t_start
+    # The numbers first, so a figure that cannot be drawn never costs them.
+    write_json(out / "results.json", results)
+    (out / "results.md").write_text(results_markdown(results))
     if figures:
         from ppo_nerf.bench_figures import make_figures
 
@@ -473,6 +497,8 @@ def _finish(results: dict, out: Path, t_start: float, figures: bool, print_fn: C
             made, skipped = make_figures(results, out / "figures")
         except ImportError as e:
             made, skipped = [], f"matplotlib is not installed ({e}); pip install -e '.[figures]'"
+        except Exception as e:  # a figure bug must not lose the benchmark
+            made, skipped = [], f"figure generation failed: {type(e).__name__}: {e}"
         results["figures"] = [str(p) for p in made]
         results["figures_skipped"] = skipped
         if skipped:

@@ -125,7 +125,7 @@ def _visual_comparison(fig_dir: Path, results: dict, evaluated: list[dict]) -> P
     views = [r["name"] for r in evaluated[0]["per_image"][:2]]
     gt = _ground_truth(results, views, evaluated[0].get("background"))
     cols = 1 + len(evaluated)
-    fig = Figure(figsize=(2.1 * cols, 2.25 * 2 * len(views) + 0.5), dpi=120)
+    fig = Figure(figsize=(2.4 * cols, 2.5 * 2 * len(views) + 0.6), dpi=150)
     for v, view in enumerate(views):
         for c in range(cols):
             top = fig.add_subplot(2 * len(views), cols, (2 * v) * cols + c + 1)
