@@ -138,7 +138,7 @@ def _ppo_nerf_paper() -> RunConfig:
     """Every setting as the paper states it: state = Fourier(origin, L=10) + Fourier(direction, L=4),
     Eq. 1 with alpha=1000, beta=10, advantage R - V(s); exploration rays use uniform samples."""
     ppo = PPOSamplerConfig(occupancy_state="none", occupancy_gate=False, explore_sampler="uniform",
-                           reward="paper", advantage="ray", field_mask="sampled")
+                           reward="paper", advantage="ray", field_mask="sampled", threshold=0.5, update_every=1)
     return RunConfig(method="ppo-nerf-paper", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="ppo", ppo=ppo)))
 
 

@@ -59,13 +59,18 @@ class NeRFField(nn.Module):
         return h
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.relu(self.sigma_head(self._trunk(x))[:, 0])
+        return self._density(self._trunk(x))
+
+    def _density(self, h: torch.Tensor) -> torch.Tensor:
+        # Softplus instead of the paper's ReLU (as mip-NeRF does): a ReLU density head can die in the
+        # first steps (measured: stuck at the background on lego within a 300 s CPU budget).
+        return torch.nn.functional.softplus(self.sigma_head(h)[:, 0] - 1.0)
 
     def forward(self, x: torch.Tensor, d: torch.Tensor, ray_indices: Optional[torch.Tensor] = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """As NGPField.forward: with ray_indices, d is one direction per ray."""
         h = self._trunk(x)
-        sigma = torch.relu(self.sigma_head(h)[:, 0])
+        sigma = self._density(h)
         enc = frequency_encode(d, self.cfg.dir_freqs)
         if ray_indices is not None:
             enc = enc[ray_indices]

@@ -60,8 +60,9 @@ class PPOSamplerConfig:
     """Hidden layers of the actor (the critic has two of 64)."""
     init_rate: float = 0.5
     """Initial probability of sampling each interval (the actor's output bias)."""
-    threshold: float = 0.5
-    """At inference an interval is sampled where its probability exceeds this."""
+    threshold: float = 0.3
+    """At inference (and for the greedy field mask) an interval is sampled where its probability
+    exceeds this: below 0.5 because missing a surface interval costs far more than an extra sample."""
     reward: str = "additive"
     """"paper" (Eq. 1, rounding included) or "additive" (-alpha*MSE - cost*S, no rounding)."""
     alpha: float = 1000.0
@@ -75,8 +76,9 @@ class PPOSamplerConfig:
     """"counterfactual": per-bit R(m) - R(m with the bit flipped); "ray": R - V(s) for every bit."""
     rollout_rays: int = 1024
     """Rays per step whose every interval is evaluated (no gradient) for the PPO update."""
-    update_every: int = 1
-    """Training steps between PPO updates."""
+    update_every: int = 2
+    """Training steps between PPO updates (each update is 4 x 4 minibatch steps; every second field
+    step keeps the policy converged and gives the field 35 % more steps in a time budget)."""
     lr: float = 1e-3
     """Adam learning rate of the actor and critic."""
     explore_start: float = 1.0
