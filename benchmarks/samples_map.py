@@ -17,7 +17,7 @@ def main() -> int:
     p.add_argument("--runs", nargs="+", required=True)
     p.add_argument("--view", type=int, default=0, help="index in the test split")
     p.add_argument("--output", required=True)
-    p.add_argument("--vmax", type=float, default=24.0, help="samples per pixel at the top of the colour scale")
+    p.add_argument("--vmax", type=float, default=32.0, help="samples per pixel at the top of the colour scale")
     args = p.parse_args()
 
     import matplotlib
@@ -31,7 +31,8 @@ def main() -> int:
     from ppo_nerf.views import render_view
 
     runs = [Path(r) for r in args.runs]
-    fig, axes = plt.subplots(2, len(runs) + 1, figsize=(3.2 * (len(runs) + 1), 6.4), squeeze=False)
+    fig, axes = plt.subplots(2, len(runs) + 1, figsize=(3.0 * (len(runs) + 1) + 1.0, 6.6), squeeze=False,
+                             layout="constrained")
     image = None
     for col, run in enumerate(runs, start=1):
         cfg, model, _, _ = load_run(run, torch.device("cpu"))
@@ -43,7 +44,7 @@ def main() -> int:
         axes[0, col].imshow(out["rgb"].numpy())
         axes[0, col].set_title(f"{cfg.method}: {psnr(out['rgb'], gt):.2f} dB")
         image = axes[1, col].imshow(spp.numpy(), cmap="inferno", vmin=0, vmax=args.vmax)
-        axes[1, col].set_title(f"samples/pixel, mean {spp.mean():.1f}")
+        axes[1, col].set_title(f"{cfg.method}\nmean {spp.mean():.1f} samples/pixel")
         if col == 1:
             axes[0, 0].imshow(gt.numpy())
             axes[0, 0].set_title(f"ground truth ({data.names[args.view]})")

@@ -67,7 +67,7 @@ def test_training_mode_samples_and_updates():
     out = model.render_rays(rays, bg)
     assert out["samples_per_ray"].sum() > 0
     before = [p.clone() for p in sampler.actor.parameters()]
-    stats = model.update(1, rays=rays, out=out, target=torch.rand(len(rays), 3), background=bg, progress=0.5)
+    stats = model.update(2, rays=rays, out=out, target=torch.rand(len(rays), 3), background=bg, progress=0.5)
     for key in ("ppo/policy_loss", "ppo/value_loss", "ppo/entropy", "ppo/approx_kl", "ppo/clipfrac",
                 "ppo/explained_variance", "ppo/mean_reward", "ppo/samples_per_ray"):
         assert key in stats, key
