@@ -55,6 +55,8 @@ def build_train_config(args):
         cfg.train.max_steps = 10 ** 9  # the time budget decides
     if args.max_time is not None:
         cfg.train.max_time = args.max_time
+    if getattr(args, "log2_hashmap_size", None) is not None:
+        cfg.model.ngp.grid.log2_hashmap_size = args.log2_hashmap_size
     return cfg
 
 
@@ -155,6 +157,8 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-time", type=_positive_float, default=None, help="stop after this many seconds, then save")
     s.add_argument("--device", default="auto", help=device_help)
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--log2-hashmap-size", type=int, choices=range(12, 25), default=None, metavar="12..24",
+                   help="log2 of the hash table size T per level (default 19; smaller = smaller web bundle)")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
     s.add_argument("--output", required=True, help="run folder")
     s.set_defaults(func=cmd_train)

@@ -1,0 +1,261 @@
+"""`ppo-nerf export`: a trained run -> a self-contained web bundle any static host can serve.
+
+BUNDLE/
+  manifest.json   format version, scene box, background, default camera, field and sampler
+                  hyperparameters, every tensor's dtype/shape/byte offset, SHA-256 of weights.bin
+  weights.bin     the tensors back to back (float16 weights; uint8 occupancy bitfield and opacities)
+  index.html, *.js, style.css   the WebGL2 viewer (plain ES modules, no build step)
+
+Tensors keep PyTorch's layout (a Linear's weight is (out, in)); the viewer repacks them for its
+shaders. The PyTorch side reads the same file back with ``ppo_nerf.web.bundle.load_bundle``.
+"""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import json
+import math
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ppo_nerf import __version__
+from ppo_nerf.encodings.hash_grid_reference import PRIMES
+from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.models import NGPModel
+from ppo_nerf.pipeline import load_run
+from ppo_nerf.samplers.occupancy import OccupancyGridSampler
+from ppo_nerf.samplers.ppo import PPOSampler
+from ppo_nerf.scene_info import read_scene_info
+
+FORMAT = "ppo-nerf-web"
+FORMAT_VERSION = 1
+STATIC_DIR = Path(__file__).parent / "static"
+ALIGN = 64
+"""Byte alignment of every tensor in weights.bin (typed-array views need at least 2)."""
+DEFAULT_EARLY_TERMINATION = 1e-4
+"""Transmittance below which the web renderer stops marching (occupancy and PPO modes)."""
+
+
+@dataclass
+class ExportSummary:
+    bundle: str
+    """The bundle folder."""
+    total_bytes: int
+    """Size of every file in the bundle."""
+    weights_bytes: int
+    """Size of weights.bin."""
+    weights_gzip_bytes: int
+    """weights.bin after gzip -6 (what a static host that compresses would send)."""
+    parts: dict
+    """Bytes per group of tensors: hash_table, mlps, policy, occupancy."""
+    modes: list
+    """Samplers the viewer offers for this bundle, preferred first."""
+    step: int
+    """Training step of the exported checkpoint."""
+
+
+class _Writer:
+    """Appends tensors to one binary blob and records where each one lives."""
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+        self.size = 0
+        self.tensors: dict[str, dict] = {}
+
+    def add(self, name: str, array: np.ndarray) -> None:
+        pad = (-self.size) % ALIGN
+        if pad:
+            self.chunks.append(b"\0" * pad)
+            self.size += pad
+        data = np.ascontiguousarray(array).tobytes()
+        self.tensors[name] = {"dtype": str(array.dtype), "shape": list(array.shape), "offset": self.size,
+                              "nbytes": len(data)}
+        self.chunks.append(data)
+        self.size += len(data)
+
+    def add_f16(self, name: str, t: torch.Tensor) -> None:
+        self.add(name, t.detach().cpu().to(torch.float16).numpy())
+
+    def blob(self) -> bytes:
+        return b"".join(self.chunks)
+
+
+def _linear_layers(seq: torch.nn.Sequential, prefix: str, w: _Writer) -> list[str]:
+    names = []
+    for i, mod in enumerate(seq):
+        if isinstance(mod, torch.nn.Linear):
+            name = f"{prefix}.{i}"
+            w.add_f16(f"{name}.weight", mod.weight)  # (out, in)
+            w.add_f16(f"{name}.bias", mod.bias)  # (out,)
+            names.append(name)
+    return names
+
+
+def pack_bits(binary: torch.Tensor) -> np.ndarray:
+    """Bool (n,) -> uint8 (ceil(n/8),); cell c is bit (c & 7) of byte (c >> 3), little-endian."""
+    return np.packbits(binary.detach().cpu().numpy().astype(np.uint8), bitorder="little")
+
+
+def quantize_unit(x: torch.Tensor) -> np.ndarray:
+    """Values in [0, 1] (clamped) -> uint8 round(x * 255)."""
+    return torch.round(x.detach().cpu().float().clamp(0.0, 1.0) * 255.0).to(torch.uint8).numpy()
+
+
+def _grid_entry(grid: OccupancyGridSampler, w: _Writer, with_alpha: bool) -> dict:
+    w.add("grid.occupied", pack_bits(grid.binary))
+    if with_alpha:
+        w.add("grid.alpha", quantize_unit(grid.occs))
+    return {"resolution": grid.cfg.resolution, "index": "(i * r + j) * r + k, i along x, k along z",
+            "occupied": "grid.occupied", "alpha": "grid.alpha" if with_alpha else None,
+            "occupied_fraction": float(grid.binary.float().mean())}
+
+
+def build_bundle_tensors(model: NGPModel, early_termination: float) -> tuple[dict, dict, _Writer]:
+    """The manifest's `field` and `sampler` sections and the tensors they name."""
+    field = model.field
+    fc = field.cfg
+    lay = field.encoding.layout
+    w = _Writer()
+    w.add_f16("field.encoding.params", field.encoding.params)  # (n_rows, F)
+    density = _linear_layers(field.density_mlp, "field.density_mlp", w)
+    color = _linear_layers(field.color_mlp, "field.color_mlp", w)
+    field_section = {
+        "type": "ngp",
+        "grid": {**{k: v for k, v in asdict(fc.grid).items() if k not in ("backend", "init_scale")},
+                 "resolutions": list(lay.resolutions), "offsets": list(lay.offsets), "sizes": list(lay.sizes),
+                 "dense": list(lay.dense), "n_rows": lay.n_rows, "hashmap_size": lay.hashmap_size,
+                 "primes": list(PRIMES), "table": "field.encoding.params",
+                 "convention": "pos = x * N_l, corner = min(floor(pos), N_l - 1); dense levels index "
+                               "x + y (N+1) + z (N+1)^2, hashed levels (x*p0 ^ y*p1 ^ z*p2) & (T-1)"},
+        "hidden_dim": fc.hidden_dim, "geo_feat_dim": fc.geo_feat_dim, "sh_degree": fc.sh_degree,
+        "density_bias": fc.density_bias, "density_activation": "exp(min(h0 + density_bias, 15))",
+        "color_input": "[SH(direction) (degree^2), geo features (h1..)]", "color_activation": "sigmoid",
+        "hidden_activation": "relu", "density_mlp": density, "color_mlp": color,
+    }
+    sampler = model.sampler
+    n_bins = getattr(sampler.cfg, "n_bins", 192)
+    sampler_section: dict = {"n_bins": n_bins, "bins": "uniform over the ray's segment inside the box, "
+                             "midpoint evaluation", "early_termination": early_termination}
+    if isinstance(sampler, PPOSampler):
+        c = sampler.cfg
+        sampler_section["kind"] = "ppo"
+        sampler_section["modes"] = ["ppo", "occupancy", "uniform"]
+        sampler_section["occupancy"] = _grid_entry(sampler.grid, w, with_alpha=c.occupancy_state == "alpha")
+        sampler_section["ppo"] = {
+            "pos_freqs": c.pos_freqs, "dir_freqs": c.dir_freqs, "occupancy_state": c.occupancy_state,
+            "occupancy_gate": c.occupancy_gate, "threshold": c.threshold, "hidden_dim": c.hidden_dim,
+            "hidden_layers": c.hidden_layers, "state_dim": sampler.state_dim,
+            "policy": _linear_layers(sampler.actor, "policy", w),
+            "state": "[Fourier((origin - centre) / half_extent, pos_freqs), Fourier(direction, dir_freqs), "
+                     "grid alpha or bits at the n_bins midpoints]; Fourier(x, L) = [x, sin(2^k pi x), "
+                     "cos(2^k pi x) for k < L]",
+            "centre": (0.5 * (sampler.aabb[0] + sampler.aabb[1])).tolist(),
+            "half_extent": float(0.5 * (sampler.aabb[1] - sampler.aabb[0]).max()),
+        }
+    elif isinstance(sampler, OccupancyGridSampler):
+        sampler_section["kind"] = "occupancy"
+        sampler_section["modes"] = ["occupancy", "uniform"]
+        sampler_section["occupancy"] = _grid_entry(sampler, w, with_alpha=False)
+    else:
+        sampler_section["kind"] = "uniform"
+        sampler_section["modes"] = ["uniform"]
+    return field_section, sampler_section, w
+
+
+def _camera_section(info: dict) -> dict:
+    aabb = torch.tensor(info["aabb"])
+    return {
+        "c2w": [v for row in info["first_c2w"] for v in row],
+        "width": int(info["width"]), "height": int(info["height"]), "fov_x": float(info["fov_x"]),
+        "focal": float(info["focal"]), "convention": "camera-to-world, row-major, OpenGL: +x right, +y up, "
+                                                      "looks down -z; pixel centres at (x + 0.5, y + 0.5)",
+        "target": (0.5 * (aabb[0] + aabb[1])).tolist(), "up": [0.0, 0.0, 1.0],
+        "distance": float(info["camera_distance"]),
+    }
+
+
+def _group_bytes(tensors: dict) -> dict:
+    parts = {"hash_table": 0, "mlps": 0, "policy": 0, "occupancy": 0}
+    for name, t in tensors.items():
+        key = ("hash_table" if name == "field.encoding.params" else "mlps" if name.startswith("field.")
+               else "policy" if name.startswith("policy.") else "occupancy")
+        parts[key] += t["nbytes"]
+    return parts
+
+
+def _check_output(output: Path) -> None:
+    if output.exists() and not output.is_dir():
+        raise PPONeRFError(f"{output}: exists and is not a folder")
+    if output.is_dir() and any(output.iterdir()) and not (output / "manifest.json").is_file():
+        raise PPONeRFError(f"{output}: folder is not empty and holds no manifest.json; refusing to write a "
+                           f"bundle over other files (pick an empty or new --output)")
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
+def copy_viewer(output: Path) -> None:
+    for src in sorted(STATIC_DIR.iterdir()):
+        if src.is_file() and src.suffix in (".html", ".js", ".css", ".svg", ".png"):
+            shutil.copyfile(src, output / src.name)
+
+
+def export_model(model: NGPModel, info: dict, background, output: Path, step: int, source: dict,
+                 early_termination: float = DEFAULT_EARLY_TERMINATION, live: bool = False) -> ExportSummary:
+    """Write a bundle for an in-memory model (``train --view`` re-exports this way while training)."""
+    output = Path(output)
+    _check_output(output)
+    output.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        field_section, sampler_section, writer = build_bundle_tensors(model, early_termination)
+    blob = writer.blob()
+    digest = hashlib.sha256(blob).hexdigest()
+    manifest = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "created_by": f"ppo-nerf {__version__}",
+        "source": {**source, "step": int(step)}, "live": bool(live),
+        "scene": {"aabb": [list(map(float, r)) for r in info["aabb"]], "near": 0.0,
+                  "far": "exit from the box", "ray_segment": "slab test against aabb, near clamped at 0",
+                  "background": [float(c) for c in background]},
+        "camera": _camera_section(info), "field": field_section, "sampler": sampler_section,
+        "tensors": writer.tensors,
+        "weights": {"file": "weights.bin", "bytes": len(blob), "sha256": digest},
+    }
+    copy_viewer(output)
+    # weights first, manifest last: a page polling the manifest never sees a checksum without its file.
+    _write_atomic(output / "weights.bin", blob)
+    _write_atomic(output / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
+    total = sum(p.stat().st_size for p in output.iterdir() if p.is_file() and not p.name.startswith("."))
+    return ExportSummary(bundle=str(output), total_bytes=total, weights_bytes=len(blob),
+                         weights_gzip_bytes=len(gzip.compress(blob, 6)) if not live else -1,
+                         parts=_group_bytes(writer.tensors), modes=sampler_section["modes"], step=int(step))
+
+
+def export_run(run_dir: Path, output: Path, early_termination: float = DEFAULT_EARLY_TERMINATION,
+               checkpoint: Optional[Path] = None) -> ExportSummary:
+    """Export the run's latest (or the given) checkpoint to a web bundle."""
+    if not (0.0 <= early_termination < 1.0) or math.isnan(early_termination):
+        raise PPONeRFError(f"--early-termination must be in [0, 1), got {early_termination}")
+    cfg, model, step, path = load_run(Path(run_dir), torch.device("cpu"), checkpoint)
+    if not isinstance(model, NGPModel):
+        raise PPONeRFError(f"{run_dir}: only hash-grid runs export to the web (ngp-uniform, ngp-occ, ppo-nerf); "
+                           f"this run's field is {cfg.model.field_type!r}")
+    info = read_scene_info(Path(run_dir))
+    source = {"run": str(run_dir), "method": cfg.method, "checkpoint": path.name}
+    return export_model(model, info, cfg.background, Path(output), step, source, early_termination)
+
+
+def format_summary(s: ExportSummary) -> str:
+    mb = lambda n: f"{n / 2**20:.2f} MiB"  # noqa: E731
+    parts = ", ".join(f"{k} {mb(v)}" for k, v in s.parts.items() if v)
+    gz = f", {mb(s.weights_gzip_bytes)} gzipped" if s.weights_gzip_bytes >= 0 else ""
+    return (f"exported step {s.step} to {s.bundle}: {mb(s.total_bytes)} in all; weights.bin {mb(s.weights_bytes)}"
+            f"{gz} ({parts}); viewer modes: {', '.join(s.modes)}")

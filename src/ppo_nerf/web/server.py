@@ -1,0 +1,501 @@
+"""A small static file server for a web bundle folder (the viewer: index.html, JS modules, weights.bin).
+
+It is meant for localhost viewing while training runs, but it is written as if the port were
+reachable by anyone: requests are parsed with tight bounds, only files under the root are ever
+opened, and a slow or hostile client can hold a connection slot for at most ``client_timeout``.
+Standard library only.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import http.client
+import io
+import math
+import os
+import re
+import socket
+import socketserver
+import stat
+import sys
+import threading
+import time
+import traceback
+from datetime import timezone
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from urllib.parse import quote, unquote_to_bytes, urlsplit
+
+from ppo_nerf.errors import PPONeRFError
+
+SERVER_NAME = "ppo-nerf"
+MAX_HEADERS = 64
+MAX_HEADER_BYTES = 16 * 1024
+CHUNK_BYTES = 256 * 1024
+# After an error reply we still swallow this much of whatever the client already sent: closing a
+# socket with unread input makes the kernel send RST, which can destroy our reply in flight.
+LINGER_BYTES = 256 * 1024
+LINGER_S = 0.5
+
+# Explicit table rather than `mimetypes`: the system tables differ between machines, and a browser
+# refuses an ES module unless it is served with a JavaScript MIME type.
+CONTENT_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".mjs": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".json": "application/json",
+    ".map": "application/json",
+    ".bin": "application/octet-stream",
+    ".png": "image/png",
+    ".jpg": "image/jpeg",
+    ".jpeg": "image/jpeg",
+    ".webp": "image/webp",
+    ".ico": "image/x-icon",
+    ".svg": "image/svg+xml",
+    ".wasm": "application/wasm",
+    ".glsl": "text/plain; charset=utf-8",
+    ".txt": "text/plain; charset=utf-8",
+}
+DEFAULT_CONTENT_TYPE = "application/octet-stream"
+
+_BAD_PERCENT = re.compile(r"%(?![0-9A-Fa-f]{2})")
+# O_NOFOLLOW: the path was resolved already, so a symlink here means it was swapped in since.
+# O_NONBLOCK: opening a FIFO swapped in at that moment must not hang the thread.
+_OPEN_FLAGS = (os.O_RDONLY | getattr(os, "O_BINARY", 0) | getattr(os, "O_NOFOLLOW", 0)
+               | getattr(os, "O_NONBLOCK", 0))
+_BUSY_REPLY = (b"HTTP/1.1 503 Service Unavailable\r\nServer: " + SERVER_NAME.encode()
+               + b"\r\nContent-Type: text/plain; charset=utf-8\r\nContent-Length: 24\r\nRetry-After: 1"
+               b"\r\nConnection: close\r\n\r\n503 Service Unavailable\n")
+
+
+def content_type(path: str) -> str:
+    """The Content-Type for a file name, by its extension."""
+    return CONTENT_TYPES.get(os.path.splitext(path)[1].lower(), DEFAULT_CONTENT_TYPE)
+
+
+def _inside(root: str, real: str) -> bool:
+    """Whether a fully resolved path lies under root and is not hidden (say via a symlink to .git)."""
+    try:
+        if os.path.commonpath([root, real]) != root:
+            return False
+    except ValueError:  # different drives on Windows
+        return False
+    rel = os.path.relpath(real, root)
+    return rel == "." or not any(part.startswith(".") for part in Path(rel).parts)
+
+
+def resolve_target(root: str, target: str) -> tuple[int, str]:
+    """Map a request target to ``(200, file path)``, ``(301, redirect location)``, ``(400, "")`` or ``(404, "")``.
+
+    ``root`` must already be a realpath. Nothing outside it is ever returned, whatever the encoding.
+    """
+    if target[:7].lower() == "http://" or target[:8].lower() == "https://":
+        try:  # absolute-form (RFC 9112 3.2.2): the host part is irrelevant to a file server
+            target = urlsplit(target).path or "/"
+        except ValueError:
+            return 400, ""
+    path = target.split("#", 1)[0].split("?", 1)[0]
+    if not path.startswith("/") or not path.isascii() or _BAD_PERCENT.search(path):
+        return 400, ""
+    try:
+        # Exactly once: "%252e" becomes the literal name "%2e", never a second-round "."
+        path = unquote_to_bytes(path).decode("utf-8")
+    except UnicodeDecodeError:
+        return 400, ""
+    if "\\" in path or any(ord(c) < 32 or ord(c) == 127 for c in path):
+        return 400, ""
+    parts = [p for p in path.split("/") if p]
+    if any(p.startswith(".") for p in parts):  # "..", "." and hidden files alike
+        return 404, ""
+    # Defence in depth: even with ".." gone, a symlink may lead out, so compare real paths.
+    real = os.path.realpath(os.path.join(root, *parts))
+    if not _inside(root, real):
+        return 404, ""
+    if os.path.isdir(real):
+        if parts and not path.endswith("/"):
+            # Redirect so that relative URLs inside that index.html resolve against the folder.
+            # Built from the checked segments, so it cannot become "//evil.example/".
+            return 301, quote("/" + "/".join(parts) + "/")
+        real = os.path.realpath(os.path.join(real, "index.html"))
+        if not _inside(root, real):
+            return 404, ""
+    if not os.path.isfile(real):
+        return 404, ""
+    return 200, real
+
+
+def _linger_close(sock: socket.socket) -> None:
+    """Half-close, then discard a bounded amount of input so our reply is not lost to a RST."""
+    try:
+        sock.shutdown(socket.SHUT_WR)
+        deadline = time.monotonic() + LINGER_S
+        budget = LINGER_BYTES
+        while budget > 0:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            sock.settimeout(left)
+            chunk = sock.recv(min(65536, budget))
+            if not chunk:
+                break
+            budget -= len(chunk)
+    except OSError:
+        pass
+
+
+def _printable(text: str) -> str:
+    """Escape control characters so a request cannot forge or garble log lines."""
+    return "".join(c if c.isprintable() else f"\\x{ord(c):02x}" for c in text)
+
+
+class _Reject(Exception):
+    """An error reply after which the connection is closed (the rest of the request is not trusted)."""
+
+    def __init__(self, status: int, headers: tuple[tuple[str, str], ...] = ()) -> None:
+        super().__init__(status)
+        self.status = status
+        self.headers = headers
+
+
+class _DeadlineReader(io.RawIOBase):
+    """Socket input whose reads share one deadline.
+
+    A plain socket timeout restarts on every byte, so a client trickling one byte every few
+    seconds (slowloris) could hold a thread for hours; the deadline bounds the whole request head.
+    """
+
+    def __init__(self, sock: socket.socket, idle_timeout: float) -> None:
+        self._sock = sock
+        self.idle_timeout = idle_timeout
+        self.deadline = math.inf
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer) -> int:
+        left = self.deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("request head took too long")
+        self._sock.settimeout(min(left, self.idle_timeout))
+        return self._sock.recv_into(buffer)
+
+
+class _Handler(BaseHTTPRequestHandler):
+    """GET/HEAD of files under the server's root; everything else is refused early."""
+
+    server: _Server
+    protocol_version = "HTTP/1.1"  # keep-alive: a viewer fetches a dozen modules at once
+    disable_nagle_algorithm = True  # headers and a small body go out as two writes
+
+    def setup(self) -> None:
+        self.timeout = self.server.client_timeout
+        super().setup()
+        self.rfile.close()  # drop makefile()'s reference, or the socket outlives close()
+        self._reader = _DeadlineReader(self.connection, self.timeout)
+        self.rfile = io.BufferedReader(self._reader)
+
+    def version_string(self) -> str:
+        return SERVER_NAME
+
+    def log_message(self, format: str, *args) -> None:  # noqa: A002 (base-class signature)
+        if not self.server.quiet:
+            sys.stderr.write(f"{self.client_address[0]} {_printable(format % args)[:300]}\n")
+
+    def log_request(self, code: int | str = "-", size: int | str = "-") -> None:
+        self.log_message("%s %s", self.requestline[:200], int(code))
+
+    def handle_one_request(self) -> None:
+        self.command, self.requestline, self.request_version = "", "", "HTTP/1.1"
+        self.close_connection = True  # until a complete, acceptable request says otherwise
+        try:
+            try:
+                self._reader.deadline = time.monotonic() + self.timeout
+                if not self._read_request():
+                    return
+                self._reader.deadline = math.inf
+                self.connection.settimeout(self.timeout)
+                self._respond()
+            except _Reject as rej:
+                self.close_connection = True
+                self.connection.settimeout(self.timeout)
+                self._send_status(rej.status, rej.headers)
+                _linger_close(self.connection)
+        except (ConnectionError, TimeoutError):
+            self.close_connection = True  # the client went away or stalled; nobody to tell
+
+    def _read_request(self) -> bool:
+        """Read and check the request line and headers; False when the client sent nothing."""
+        limit = self.server.max_url_bytes
+        line = self.rfile.readline(limit + 1)
+        if line in (b"\r\n", b"\n"):  # RFC 9112 2.2: tolerate a stray CRLF between requests
+            line = self.rfile.readline(limit + 1)
+        if not line:
+            return False
+        if len(line) > limit:
+            raise _Reject(414)
+        if not line.endswith(b"\n"):
+            return False  # connection closed mid-line
+        self.requestline = line.decode("latin-1").rstrip("\r\n")
+        words = self.requestline.split(" ")
+        if len(words) != 3:
+            raise _Reject(400)
+        self.command, self._target, version = words
+        if version not in ("HTTP/1.0", "HTTP/1.1"):
+            raise _Reject(505 if version.startswith("HTTP/") else 400)
+        self.request_version = version
+        if self.command not in ("GET", "HEAD"):
+            # Refuse before reading the headers or any body: nothing here accepts uploads.
+            raise _Reject(405, (("Allow", "GET, HEAD"),))
+        self.headers = self._read_headers()
+        if "Transfer-Encoding" in self.headers:
+            raise _Reject(400)
+        for value in self.headers.get_all("Content-Length") or ():
+            value = value.strip()
+            if not (value.isascii() and value.isdigit()):
+                raise _Reject(400)
+            if int(value) > 0:
+                raise _Reject(413)
+        connection = self.headers.get("Connection", "").lower()
+        self.close_connection = version == "HTTP/1.0" or "close" in connection
+        return True
+
+    def _read_headers(self) -> http.client.HTTPMessage:
+        """Header lines, bounded in count and bytes (http.server would allow 100 lines of 64 KiB)."""
+        lines: list[bytes] = []
+        size = 0
+        while True:
+            line = self.rfile.readline(MAX_HEADER_BYTES - size + 1)
+            size += len(line)
+            if size > MAX_HEADER_BYTES:
+                raise _Reject(431)
+            if not line.endswith(b"\n"):
+                raise ConnectionAbortedError("client closed mid-request")
+            if line in (b"\r\n", b"\n"):
+                break
+            lines.append(line)
+            if len(lines) > MAX_HEADERS:
+                raise _Reject(431)
+        return http.client.parse_headers(io.BytesIO(b"".join(lines) + b"\r\n"))
+
+    def _respond(self) -> None:
+        status, value = resolve_target(self.server.root, self._target)
+        if status == 400:
+            raise _Reject(400)
+        if status == 301:
+            self._send_status(301, (("Location", value),))
+        elif status == 404:
+            self._send_status(404)
+        else:
+            self._send_file(value)
+
+    def _send_status(self, status: int, headers: tuple[tuple[str, str], ...] = ()) -> None:
+        """A short plain-text reply for anything that is not a file."""
+        body = f"{status} {self.responses[status][0]}\n".encode()
+        self.send_response(status)
+        self.send_header("Content-Type", "text/plain; charset=utf-8")
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("X-Content-Type-Options", "nosniff")
+        for name, value in headers:
+            self.send_header(name, value)
+        if self.close_connection:
+            self.send_header("Connection", "close")
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _send_file(self, path: str) -> None:
+        try:
+            fd = os.open(path, _OPEN_FLAGS)
+        except OSError:  # removed or swapped for a symlink since it was resolved
+            self._send_status(404)
+            return
+        with os.fdopen(fd, "rb") as f:
+            st = os.fstat(f.fileno())
+            if not stat.S_ISREG(st.st_mode):
+                self._send_status(404)
+                return
+            # mtime_ns as well as size: a re-export within the same second must still look new.
+            etag = f'"{st.st_size:x}-{st.st_mtime_ns:x}"'
+            modified = self._modified_since(etag, st.st_mtime)
+            self.send_response(200 if modified else 304)
+            self.send_header("ETag", etag)
+            self.send_header("Last-Modified", email.utils.formatdate(st.st_mtime, usegmt=True))
+            # The bundle can be re-exported during training: browsers must revalidate every time.
+            self.send_header("Cache-Control", "no-cache")
+            self.send_header("X-Content-Type-Options", "nosniff")
+            if modified:
+                self.send_header("Content-Type", content_type(path))
+                self.send_header("Content-Length", str(st.st_size))
+            if self.close_connection:
+                self.send_header("Connection", "close")
+            self.end_headers()
+            if modified and self.command == "GET":
+                self._copy(f, st.st_size)
+
+    def _modified_since(self, etag: str, mtime: float) -> bool:
+        """False when the client's cached copy is current (If-None-Match wins over If-Modified-Since)."""
+        match = self.headers.get("If-None-Match")
+        if match is not None:
+            tags = [t.strip().removeprefix("W/") for t in match.split(",")]
+            return not (etag in tags or "*" in tags)
+        since = self.headers.get("If-Modified-Since")
+        if not since:
+            return True
+        try:
+            when = email.utils.parsedate_to_datetime(since)
+        except (TypeError, ValueError, IndexError):
+            return True
+        if when.tzinfo is None:
+            when = when.replace(tzinfo=timezone.utc)
+        return int(mtime) > when.timestamp()
+
+    def _copy(self, f: io.BufferedReader, size: int) -> None:
+        """Stream exactly ``size`` bytes, whatever happens to the file meanwhile."""
+        left = size
+        while left > 0:
+            chunk = f.read(min(CHUNK_BYTES, left))
+            if not chunk:
+                break
+            self.wfile.write(chunk)
+            left -= len(chunk)
+        if left:
+            # The file shrank mid-send (re-exported in place): the framing promised by
+            # Content-Length is broken, so the only honest thing left is to end the connection.
+            self.close_connection = True
+
+
+class _Server(ThreadingHTTPServer):
+    """A threading HTTP server with a cap on concurrently served connections."""
+
+    allow_reuse_address = True  # restart right away despite TIME_WAIT sockets
+    allow_reuse_port = False  # never share the port with (or steal it from) another process
+    daemon_threads = True
+    block_on_close = False  # stop() must not wait for clients that are still downloading
+    request_queue_size = 128  # the default 5 drops SYNs (1 s retry) when a page opens many at once
+    client_timeout = 10.0  # seconds: idle keep-alive, the whole request head, and each send
+    slot_wait = 2.0  # seconds a connection beyond max_connections waits before a 503
+
+    def __init__(self, host: str, port: int, root: Path, max_connections: int, max_url_bytes: int,
+                 quiet: bool) -> None:
+        if max_connections < 1 or max_url_bytes < 16:
+            raise ValueError("max_connections must be >= 1 and max_url_bytes >= 16")
+        self.root = os.path.realpath(root)
+        self.max_url_bytes = max_url_bytes
+        self.quiet = quiet
+        self.slots = threading.BoundedSemaphore(max_connections)
+        self.active: set[socket.socket] = set()
+        self.active_lock = threading.Lock()
+        self.address_family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        super().__init__((host, port), _Handler)
+
+    def server_bind(self) -> None:
+        # HTTPServer.server_bind calls socket.getfqdn(), a reverse DNS lookup that can take seconds.
+        socketserver.TCPServer.server_bind(self)
+        self.server_name, self.server_port = self.server_address[:2]
+
+    def process_request_thread(self, request: socket.socket, client_address) -> None:
+        # The slot is taken in the worker thread so that a full house never stalls accept().
+        if not self.slots.acquire(timeout=self.slot_wait):
+            try:
+                request.settimeout(1.0)
+                request.sendall(_BUSY_REPLY)
+            except OSError:
+                pass
+            _linger_close(request)
+            self.shutdown_request(request)
+            return
+        with self.active_lock:
+            self.active.add(request)
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            with self.active_lock:
+                self.active.discard(request)
+            self.slots.release()
+
+    def handle_error(self, request, client_address) -> None:
+        error = sys.exc_info()[1]
+        if isinstance(error, (ConnectionError, TimeoutError)):
+            return  # a client that went away is routine, not worth a traceback
+        sys.stderr.write(f"{SERVER_NAME}: error serving {client_address[0]}: {error!r}\n")
+        if not self.quiet:
+            traceback.print_exc()
+
+    def server_close(self) -> None:
+        super().server_close()
+        # Cut open keep-alive connections too, or they would go on being served after stop().
+        with self.active_lock:
+            for sock in self.active:
+                try:
+                    sock.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+
+class BundleServer:
+    """Serve a web bundle folder over HTTP (GET and HEAD only), from a daemon thread or the caller's.
+
+    >>> with BundleServer(Path("run/web"), port=0) as server:
+    ...     print(server.url)
+    """
+
+    def __init__(self, root: Path, host: str = "127.0.0.1", port: int = 7007, max_connections: int = 64,
+                 max_url_bytes: int = 4096, quiet: bool = True) -> None:
+        root = Path(root)
+        if not root.is_dir():
+            raise PPONeRFError(f"{root}: no such folder (expected a web bundle with index.html)")
+        if not (root / "index.html").is_file():
+            raise PPONeRFError(f"{root}: no index.html in this folder (not a web bundle)")
+        try:
+            self._httpd = _Server(host, port, root, max_connections, max_url_bytes, quiet)
+        except (OSError, OverflowError) as error:  # OverflowError: a port outside 0-65535
+            reason = getattr(error, "strerror", None) or str(error)
+            raise PPONeRFError(f"cannot listen on {host}:{port}: {reason} (pick another --port)") from None
+        self.root = root
+        self.host = host
+        self.port: int = self._httpd.server_address[1]
+        shown = f"[{host}]" if ":" in host else host
+        self.url: str = f"http://{shown}:{self.port}/"
+        self._thread: threading.Thread | None = None
+        self._served = False  # shutdown() would wait forever on a loop that never ran
+        self._stopped = False
+        self._lock = threading.Lock()
+
+    def start(self) -> BundleServer:
+        """Serve in a daemon thread; returns self so that ``BundleServer(...).start()`` reads well."""
+        with self._lock:
+            if self._stopped:
+                raise RuntimeError("BundleServer was stopped; make a new one")
+            if self._thread is None:
+                self._served = True
+                self._thread = threading.Thread(target=self._httpd.serve_forever, args=(0.1,),
+                                                name=f"{SERVER_NAME}-web:{self.port}", daemon=True)
+                self._thread.start()
+        return self
+
+    def serve_forever(self) -> None:
+        """Serve in the caller's thread until stop() (from another thread) or KeyboardInterrupt."""
+        with self._lock:
+            if self._stopped:
+                raise RuntimeError("BundleServer was stopped; make a new one")
+            self._served = True
+        self._httpd.serve_forever(poll_interval=0.1)
+
+    def stop(self) -> None:
+        """Stop serving and release the port; safe to call more than once."""
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+        if self._served:
+            self._httpd.shutdown()
+        if self._thread is not None:
+            self._thread.join()
+        self._httpd.server_close()
+
+    def __enter__(self) -> BundleServer:
+        return self.start()
+
+    def __exit__(self, *exc_info) -> None:
+        self.stop()
