@@ -29,3 +29,18 @@ def tiny_scene(tmp_path_factory) -> Path:
     from ppo_nerf.data.scene_generator import make_scene
 
     return make_scene(tmp_path_factory.mktemp("scene"), n_train=24, n_val=2, n_test=3, resolution=32, seed=0)
+
+
+@pytest.fixture(scope="session")
+def tiny_ppo_run(tiny_scene, tmp_path_factory) -> Path:
+    """A ppo-nerf run trained for 60 steps on the tiny scene (hash table T=2^14), made once per session."""
+    from ppo_nerf.configs import preset
+    from ppo_nerf.training import train
+
+    cfg = preset("ppo-nerf")
+    cfg.data, cfg.device, cfg.seed = str(tiny_scene), "cpu", 0
+    cfg.model.ngp.grid.log2_hashmap_size = 14
+    cfg.train.max_steps = 60
+    run = tmp_path_factory.mktemp("ppo_run")
+    train(cfg, run, quiet=True)
+    return run

@@ -68,7 +68,34 @@ def cmd_train(args) -> int:
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not args.overwrite:
         raise PPONeRFError(f"{out}: already holds a trained run (pass --overwrite to train over it, or pick "
                            f"another --output)")
-    train(cfg, out)
+    preview = None
+    if args.view:
+        if cfg.model.field_type != "ngp":
+            raise PPONeRFError(f"--view: the web viewer shows hash-grid presets, not {args.preset!r}")
+        from ppo_nerf.web.live import LivePreview
+
+        preview = LivePreview(out, cfg, host=args.host, port=args.port, every=args.view_every,
+                              open_browser=not args.no_browser)
+    try:
+        train(cfg, out, on_step=preview)
+    finally:
+        if preview is not None:
+            preview.close()
+    return 0
+
+
+def cmd_export(args) -> int:
+    from ppo_nerf.web.export import export_run, format_summary
+
+    print(format_summary(export_run(Path(args.run), Path(args.output), early_termination=args.early_termination)))
+    return 0
+
+
+def cmd_view(args) -> int:
+    from ppo_nerf.web.live import bundle_for_run, serve_until_interrupted
+
+    bundle = Path(args.bundle) if args.bundle else bundle_for_run(Path(args.run))
+    serve_until_interrupted(bundle, host=args.host, port=args.port, open_browser=not args.no_browser)
     return 0
 
 
@@ -113,17 +140,22 @@ def cmd_demo(args) -> int:
     root = Path(args.output)
     scene = root / "scene"
     run = root / f"run-{args.preset}"
-    print(f"[1/4] making a procedural scene in {scene}")
+    print(f"[1/5] making a procedural scene in {scene}")
     make_scene(scene, n_train=60, n_val=4, n_test=8, resolution=args.resolution, seed=0)
     print(f"[2/4] training {args.preset} for {args.max_time:.0f} s on {args.device} -> {run}")
     cfg = preset(args.preset)
     cfg.data, cfg.device = str(scene), args.device
     cfg.train.max_steps, cfg.train.max_time = 10 ** 9, args.max_time
     train(cfg, run)
-    print("[3/4] evaluating on the test views")
+    print("[3/5] evaluating on the test views")
     report = evaluate(run, run / "eval" / "test.json", device=args.device)
-    print("[4/4] rendering an orbit video")
+    print("[4/5] rendering an orbit video")
     video = render(run, run / "orbit.mp4", device=args.device, n_frames=48)
+    print("[5/5] exporting the web bundle")
+    from ppo_nerf.web.export import export_run, format_summary
+
+    bundle = run / "bundle"
+    print(format_summary(export_run(run, bundle)))
     r = report["results"]
     print("\ndone:")
     print(f"  scene        {scene}")
@@ -132,7 +164,18 @@ def cmd_demo(args) -> int:
           f"{r['samples_per_ray']:.1f} samples/ray, {r['render_seconds_per_image']:.3f} s/image")
     print(f"  test renders {run / 'eval' / 'test_images'}")
     print(f"  video        {video}")
+    print(f"  web bundle   {bundle}   (ppo-nerf view --bundle {bundle})")
+    if not args.no_view:
+        from ppo_nerf.web.live import serve_until_interrupted
+
+        serve_until_interrupted(bundle, host=args.host, port=args.port, open_browser=True, fallback=True)
     return 0
+
+
+def _add_server_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--host", default="127.0.0.1", help="address the viewer server binds (default: loopback only)")
+    s.add_argument("--port", type=int, default=7007, help="port of the viewer server")
+    s.add_argument("--no-browser", action="store_true", help="print the viewer URL without opening a browser")
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -160,6 +203,9 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--log2-hashmap-size", type=int, choices=range(12, 25), default=None, metavar="12..24",
                    help="log2 of the hash table size T per level (default 19; smaller = smaller web bundle)")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
+    s.add_argument("--view", action="store_true", help="serve a live web preview that refreshes while training")
+    s.add_argument("--view-every", type=_positive_float, default=15.0, help="seconds between live re-exports")
+    _add_server_args(s)
     s.add_argument("--output", required=True, help="run folder")
     s.set_defaults(func=cmd_train)
 
@@ -186,6 +232,20 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", default="auto", help=device_help)
     s.set_defaults(func=cmd_render)
 
+    s = sub.add_parser("export", help="write a web bundle (manifest.json, weights.bin, viewer) for a run")
+    s.add_argument("--run", required=True, help="run folder (a hash-grid preset)")
+    s.add_argument("--output", required=True, help="bundle folder to write (new, empty or an older bundle)")
+    s.add_argument("--early-termination", type=float, default=1e-4,
+                   help="the viewer stops a ray when its transmittance falls below this (0: never)")
+    s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("view", help="serve a web bundle (or a run, exported first) and print its URL")
+    src = s.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bundle", help="bundle folder made by `ppo-nerf export`")
+    src.add_argument("--run", help="run folder: exported to RUN/bundle first (again when a newer checkpoint exists)")
+    _add_server_args(s)
+    s.set_defaults(func=cmd_view)
+
     s = sub.add_parser("bench", help="train and evaluate presets side by side; tables and figures")
     s.add_argument("--data", required=True, help="dataset folder (Blender or instant-ngp transforms)")
     s.add_argument("--presets", default="ngp-uniform,ngp-occ,ppo-nerf,nerf",
@@ -207,6 +267,8 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-time", type=_positive_float, default=120.0, help="training seconds")
     s.add_argument("--resolution", type=_positive_int, default=64)
     s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--no-view", action="store_true", help="do not serve the viewer at the end")
+    _add_server_args(s)
     s.set_defaults(func=cmd_demo)
     return p
 

@@ -88,7 +88,7 @@ class ViewerPage:
 
 
 @contextmanager
-def open_browser() -> Iterator[object]:
+def open_browser(extra_args: Sequence[str] = ()) -> Iterator[object]:
     """A headless Chromium (Playwright ``Browser``); raises PPONeRFError where none can start."""
     reason = browser_unavailable_reason()
     if reason:
@@ -96,7 +96,7 @@ def open_browser() -> Iterator[object]:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=chromium_path(), headless=True, args=CHROMIUM_ARGS)
+        browser = pw.chromium.launch(executable_path=chromium_path(), headless=True, args=CHROMIUM_ARGS + list(extra_args))
         try:
             yield browser
         finally:
@@ -110,3 +110,9 @@ def open_viewer(browser, url: str, viewport: tuple[int, int] = (800, 600)) -> Vi
     page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
     page.goto(url)
     return ViewerPage(page, console)
+
+
+def launch_another(browser, extra_args: Sequence[str] = ()):
+    """A second Chromium from the same Playwright session (one with other flags); close it yourself."""
+    return browser.browser_type.launch(executable_path=chromium_path(), headless=True,
+                                       args=CHROMIUM_ARGS + list(extra_args))

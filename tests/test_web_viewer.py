@@ -1,0 +1,154 @@
+"""The WebGL2 viewer in headless Chromium (SwiftShader) against the PyTorch renderer of the same bundle.
+
+Skipped with the reason where Playwright or Chromium is missing (.ci/run installs both).
+"""
+
+import io
+import json
+import shutil
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+import torch
+
+from ppo_nerf.metrics import psnr
+from ppo_nerf.render_video import single_camera
+from ppo_nerf.views import render_view
+from ppo_nerf.web.bundle import load_bundle, read_manifest
+from ppo_nerf.web.export import export_run
+from ppo_nerf.web.headless import browser_unavailable_reason, camera_hash, launch_another, open_browser, open_viewer
+from ppo_nerf.web.server import BundleServer
+
+REASON = browser_unavailable_reason()
+pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no headless browser: {REASON}")
+TIMEOUT = 240.0
+
+
+@pytest.fixture(scope="module")
+def bundle(tiny_ppo_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("web") / "bundle"
+    export_run(tiny_ppo_run, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def server(bundle):
+    with BundleServer(bundle, port=0) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with open_browser() as b:
+        yield b
+
+
+def torch_render(bundle, mode, c2w, w, h, fov):
+    _, model = load_bundle(bundle, mode)
+    out = render_view(model, single_camera(torch.tensor(c2w, dtype=torch.float32).view(4, 4), w, h, fov), 0,
+                      model.field.aabb, torch.tensor(read_manifest(bundle)["scene"]["background"]))
+    return (out["rgb"].numpy() * 255 + 0.5).astype(np.uint8), float(out["samples_per_ray"].float().mean())
+
+
+@pytest.mark.parametrize("mode", ["ppo", "occupancy", "uniform"])
+def test_browser_frame_matches_pytorch(bundle, server, browser, mode, tmp_path):
+    m = read_manifest(bundle)
+    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
+    w, h = 40, 30  # not square: a swapped axis would show
+    page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, mode))
+    try:
+        state = page.wait_ready(TIMEOUT)
+        img = imageio.imread(io.BytesIO(page.snapshot_png()))
+    finally:
+        page.page.close()
+    assert state["sampler"] == mode and (state["width"], state["height"]) == (w, h)
+    assert img.shape[:2] == (h, w)
+    ref, ref_spp = torch_render(bundle, mode, c2w, w, h, fov)
+    value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref / 255.0)))
+    assert value >= 35.0, f"{mode}: browser vs PyTorch PSNR {value:.2f} dB"
+    assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
+    assert ref_spp > 0
+
+
+def test_overlay_heatmap_and_controls(bundle, server, browser, tmp_path):
+    page = open_viewer(browser, server.url + "#scale=0.05&heatmap=1", viewport=(640, 480))
+    try:
+        page.wait_ready(TIMEOUT)
+        p = page.page
+        stats = p.inner_text("#stats")
+        assert "ms" in stats and "fps" in stats and "samples/px" in stats and "ppo" in stats
+        assert p.is_visible("#legend") and p.is_visible("#panel")
+        assert p.eval_on_selector_all("#sampler option", "os => os.map(o => o.value)") == ["ppo", "occupancy", "uniform"]
+        p.screenshot(path=str(tmp_path / "heat.png"))
+        shot = imageio.imread(tmp_path / "heat.png")
+        assert shot[..., :3].std() > 5  # not a blank page
+        # a drag orbits the camera: the next frame is rendered from elsewhere
+        before = p.evaluate("() => ppoNerf.snapshot()")
+        p.mouse.move(100, 380)
+        p.mouse.down()
+        p.mouse.move(160, 390, steps=4)
+        p.mouse.up()
+        p.wait_for_function("(b) => ppoNerf.snapshot() !== b", arg=before, timeout=TIMEOUT * 1000)
+        p.select_option("#sampler", "occupancy")
+        p.wait_for_function("() => ppoNerf.sampler === 'occupancy'")
+    finally:
+        page.page.close()
+
+
+def test_bad_url_camera_is_reported(server, browser):
+    page = open_viewer(browser, server.url + "#c2w=1,2,3&w=10&h=10")
+    try:
+        with pytest.raises(Exception, match="c2w needs 16 finite numbers"):
+            page.wait_ready(TIMEOUT)
+        assert page.page.is_visible("#error")
+    finally:
+        page.page.close()
+
+
+def test_corrupt_weights_are_reported(bundle, browser, tmp_path):
+    b = tmp_path / "b"
+    shutil.copytree(bundle, b)
+    data = bytearray((b / "weights.bin").read_bytes())
+    data[10] ^= 0xFF
+    (b / "weights.bin").write_bytes(bytes(data))
+    with BundleServer(b, port=0) as srv:
+        page = open_viewer(browser, srv.url)
+        try:
+            with pytest.raises(Exception, match="SHA-256 does not match"):
+                page.wait_ready(TIMEOUT)
+        finally:
+            page.page.close()
+
+
+def test_no_webgl2_message(server, browser):
+    b = launch_another(browser, ["--disable-webgl", "--disable-3d-apis"])
+    try:
+        page = open_viewer(b, server.url)
+        with pytest.raises(Exception, match="no WebGL2"):
+            page.wait_ready(TIMEOUT)
+        assert "WebGL2" in page.page.inner_text("#error")
+    finally:
+        b.close()
+
+
+def test_live_bundle_reloads_when_reexported(tiny_ppo_run, browser, tmp_path):
+    from ppo_nerf.pipeline import load_run
+    from ppo_nerf.scene_info import read_scene_info
+    from ppo_nerf.web.export import export_model
+
+    cfg, model, step, _ = load_run(tiny_ppo_run, torch.device("cpu"))
+    info = read_scene_info(tiny_ppo_run)
+    b = tmp_path / "live"
+    export_model(model, info, cfg.background, b, step, {"run": "test"}, live=True)
+    with BundleServer(b, port=0) as srv:
+        page = open_viewer(browser, srv.url + "#scale=0.1", viewport=(200, 150))
+        try:
+            page.wait_ready(TIMEOUT)
+            with torch.no_grad():
+                model.field.color_mlp[-1].bias.add_(1.0)
+            export_model(model, info, cfg.background, b, step + 1, {"run": "test"}, live=True)
+            page.page.wait_for_function(f"() => ppoNerf.step === {step + 1}", timeout=TIMEOUT * 1000)
+            assert "step" in page.page.inner_text("#stats")
+        finally:
+            page.page.close()
