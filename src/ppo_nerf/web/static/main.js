@@ -6,6 +6,7 @@
 //   snapshot()        PNG data URL of the last frame at its native size (also the "save image" button)
 //   benchmark(n, sampler?)  renders n frames, resolves to {medianMs, meanMs, framesMs, samplesPerPixel}
 //   error             the message shown when something failed, else null
+//   gpu               the WebGL renderer string (SwiftShader on a machine without a GPU)
 
 import { OrbitControls, parseHash, pinhole } from "./camera.js";
 import { createContext, ViewerError } from "./gl.js";
@@ -19,6 +20,7 @@ const state = { manifest: null, renderer: null, controls: null, opts: {}, sample
 
 const api = {
   ready: false, frameMs: null, samplesPerPixel: null, sampler: null, error: null, step: null, width: null, height: null,
+  gpu: null,
   snapshot, benchmark, setSampler: (s) => setSampler(s),
 };
 window.ppoNerf = api;
@@ -251,6 +253,8 @@ async function main() {
       throw new ViewerError(`URL: sampler=${sampler} is not in this bundle (it has ${manifest.sampler.modes.join(", ")})`);
     }
     state.gl = createContext(canvas);
+    const dbg = state.gl.getExtension("WEBGL_debug_renderer_info");
+    api.gpu = state.gl.getParameter(dbg ? dbg.UNMASKED_RENDERER_WEBGL : state.gl.RENDERER);
     const tensors = await loadWeights(manifest);
     state.renderer = new Renderer(state.gl, manifest, tensors);
     state.sampler = sampler;
