@@ -141,3 +141,18 @@ def test_train_view_serves_a_live_bundle(tiny_scene, tmp_path, capsys):
     m = read_manifest(run / "live-bundle")
     assert m["live"] is False and m["source"]["step"] == 20  # the last export comes from the saved checkpoint
     assert m["sampler"]["modes"] == ["occupancy", "uniform"]
+
+
+@pytest.mark.parametrize("name, modes", [("ppo-nerf", ["ppo", "occupancy", "uniform"]), ("ppo-nerf-paper", ["ppo", "uniform"]),
+                                         ("ngp-occ", ["occupancy", "uniform"]), ("ngp-uniform", ["uniform"])])
+def test_modes_follow_the_sampler(name, modes):
+    from ppo_nerf.configs import preset
+    from ppo_nerf.pipeline import build_model
+    from ppo_nerf.web.export import build_bundle_tensors
+
+    cfg = preset(name)
+    cfg.model.ngp.grid.log2_hashmap_size = 12
+    _, sampler, writer = build_bundle_tensors(build_model(cfg, torch.tensor([[-1.0] * 3, [1.0] * 3])), 1e-4)
+    assert sampler["modes"] == modes and sampler["kind"] == modes[0]
+    assert ("grid.occupied" in writer.tensors) == (name != "ngp-uniform")
+    assert ("policy.0.weight" in writer.tensors) == name.startswith("ppo")

@@ -145,7 +145,8 @@ def build_bundle_tensors(model: NGPModel, early_termination: float) -> tuple[dic
     if isinstance(sampler, PPOSampler):
         c = sampler.cfg
         sampler_section["kind"] = "ppo"
-        sampler_section["modes"] = ["ppo", "occupancy", "uniform"]
+        # a grid the agent never refreshed (the paper's state, no gate) is no occupancy grid to compare with
+        sampler_section["modes"] = ["ppo", "occupancy", "uniform"] if sampler.uses_grid else ["ppo", "uniform"]
         sampler_section["occupancy"] = _grid_entry(sampler.grid, w, with_alpha=c.occupancy_state == "alpha")
         sampler_section["ppo"] = {
             "pos_freqs": c.pos_freqs, "dir_freqs": c.dir_freqs, "occupancy_state": c.occupancy_state,
