@@ -45,7 +45,8 @@ def field_cost(m: dict) -> dict:
 
 
 def policy_cost(m: dict) -> dict:
-    """Per pixel: the actor MLP without the origin columns (folded on the CPU) and its weight fetches."""
+    """Per pixel: the actor MLP without the origin columns (folded on the CPU), its weight reads (vec4
+    loads from uniform blocks, or texel fetches where the GPU's blocks are too small) and the grid fetches."""
     p = m["sampler"]["ppo"]
     n_pos = 3 * (1 + 2 * p["pos_freqs"])
     macs, tiles = 0, 0
@@ -54,20 +55,21 @@ def policy_cost(m: dict) -> dict:
         inp -= n_pos if i == 0 else 0
         macs += out * inp
         tiles += math.ceil(out / 4) * math.ceil(inp / 4)
-    return {"macs": macs, "fetches": 4 * tiles + m["sampler"]["n_bins"]}  # + the grid along the ray
+    return {"macs": macs, "weight_reads": 4 * tiles, "fetches": m["sampler"]["n_bins"]}
 
 
 def pixel_cost(m: dict, mode: str, spp: float) -> dict:
     f = field_cost(m)
     k = m["sampler"]["n_bins"]
-    fetches, macs = spp * f["fetches"], spp * f["macs"]
+    fetches, macs, weight_reads = spp * f["fetches"], spp * f["macs"], 0
     if mode == "occupancy":
         fetches += k
     if mode == "ppo":
         p = policy_cost(m)
         fetches += p["fetches"]
         macs += p["macs"]
-    return {"fetches": fetches, "macs": macs}
+        weight_reads = p["weight_reads"]
+    return {"fetches": fetches, "macs": macs, "policy_weight_reads": weight_reads}
 
 
 def chromium_version(path: str) -> str:
@@ -87,6 +89,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=5, help="timed frames per sampler")
     ap.add_argument("--uniform-frames", type=int, default=2, help="timed frames of the (slow) uniform sampler")
     ap.add_argument("--output", type=Path, default=None, help="JSON to write")
+    ap.add_argument("--policy-weights", default="auto", choices=["auto", "uniform", "texture"],
+                    help="where the viewer keeps the policy's weights")
     args = ap.parse_args(argv)
 
     tmp = None
@@ -104,9 +108,10 @@ def main(argv=None) -> int:
     from ppo_nerf.web.headless import chromium_path
 
     with BundleServer(bundle, port=0) as srv, open_browser() as browser:
-        page = open_viewer(browser, srv.url + "index.html" + camera_hash(c2w, n, n, fov, samplers[0]))
+        page = open_viewer(browser, srv.url + "index.html" + camera_hash(c2w, n, n, fov, samplers[0], policy=args.policy_weights))
         page.wait_ready(600)
         gpu = page.page.evaluate("() => ppoNerf.gpu")
+        policy_weights = page.page.evaluate("() => ppoNerf.policyWeights")
         for s in samplers:
             frames = args.uniform_frames if s == "uniform" else args.frames
             t = time.perf_counter()
@@ -126,6 +131,7 @@ def main(argv=None) -> int:
                 "pytorch_samples_per_pixel": float(out["samples_per_ray"].float().mean()),
                 "psnr_vs_pytorch": float(psnr(torch.from_numpy(img / 255.0), torch.from_numpy(ref / 255.0))),
                 "fetches_per_pixel": cost["fetches"], "macs_per_pixel": cost["macs"],
+                "policy_weight_reads_per_pixel": cost["policy_weight_reads"], "policy_weights": policy_weights,
                 "wall_s": time.perf_counter() - t,
             })
             print(f"{s:10s} median {r['medianMs']:9.1f} ms over {frames} frames, {r['samplesPerPixel']:.2f} samples/px",
@@ -140,7 +146,7 @@ def main(argv=None) -> int:
         "bundle": {"source": m["source"], "weights_bytes": m["weights"]["bytes"],
                    "log2_hashmap_size": m["field"]["grid"]["log2_hashmap_size"]},
         "size": [n, n], "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
-        "browser": chromium_version(chromium_path()), "webgl_renderer": gpu,
+        "browser": chromium_version(chromium_path()), "webgl_renderer": gpu, "policy_weights": policy_weights,
         "field_cost": field_cost(m), "policy_cost": policy_cost(m) if "ppo" in m["sampler"] else None,
         "results": results,
     }

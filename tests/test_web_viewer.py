@@ -51,15 +51,18 @@ def torch_render(bundle, mode, c2w, w, h, fov):
     return (out["rgb"].numpy() * 255 + 0.5).astype(np.uint8), float(out["samples_per_ray"].float().mean())
 
 
-@pytest.mark.parametrize("mode", ["ppo", "occupancy", "uniform"])
-def test_browser_frame_matches_pytorch(bundle, server, browser, mode, tmp_path):
+@pytest.mark.parametrize("mode, policy", [("ppo", "uniform"), ("ppo", "texture"), ("occupancy", "auto"),
+                                          ("uniform", "auto")])
+def test_browser_frame_matches_pytorch(bundle, server, browser, mode, policy, tmp_path):
     m = read_manifest(bundle)
     c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
     w, h = 40, 30  # not square: a swapped axis would show
-    page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, mode))
+    page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, mode, policy=policy))
     try:
         state = page.wait_ready(TIMEOUT)
         img = imageio.imread(io.BytesIO(page.snapshot_png()))
+        if mode == "ppo":
+            assert page.page.evaluate("() => ppoNerf.policyWeights") == policy
     finally:
         page.page.close()
     assert state["sampler"] == mode and (state["width"], state["height"]) == (w, h)

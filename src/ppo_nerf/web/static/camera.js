@@ -38,6 +38,10 @@ export function parseHash(hash) {
     out.fovX = fov;
   }
   if (params.has("sampler")) out.sampler = params.get("sampler");
+  if (params.has("policy")) {
+    out.policy = params.get("policy");
+    if (!["auto", "uniform", "texture"].includes(out.policy)) throw new Error(`URL: policy=${out.policy} must be auto, uniform or texture`);
+  }
   if (params.has("heatmap")) out.heatmap = params.get("heatmap") === "1";
   if (params.has("overlay")) out.overlay = params.get("overlay") !== "0";
   const s = num("scale");

@@ -7,6 +7,7 @@
 //   benchmark(n, sampler?)  renders n frames, resolves to {medianMs, meanMs, framesMs, samplesPerPixel}
 //   error             the message shown when something failed, else null
 //   gpu               the WebGL renderer string (SwiftShader on a machine without a GPU)
+//   policyWeights     "uniform" (uniform blocks) or "texture": where the policy's weights live
 
 import { OrbitControls, parseHash, pinhole } from "./camera.js";
 import { createContext, ViewerError } from "./gl.js";
@@ -20,7 +21,7 @@ const state = { manifest: null, renderer: null, controls: null, opts: {}, sample
 
 const api = {
   ready: false, frameMs: null, samplesPerPixel: null, sampler: null, error: null, step: null, width: null, height: null,
-  gpu: null,
+  gpu: null, policyWeights: null,
   snapshot, benchmark, setSampler: (s) => setSampler(s),
 };
 window.ppoNerf = api;
@@ -184,7 +185,7 @@ async function pollLive() {
     const m = await fetchManifest();
     if (m.weights.sha256 !== state.manifest.weights.sha256) {
       const tensors = await loadWeights(m);
-      const renderer = new Renderer(state.gl, m, tensors);
+      const renderer = new Renderer(state.gl, m, tensors, { policyWeights: state.opts.policy });
       state.renderer.dispose();
       state.renderer = renderer;
       state.manifest = m;
@@ -256,7 +257,8 @@ async function main() {
     const dbg = state.gl.getExtension("WEBGL_debug_renderer_info");
     api.gpu = state.gl.getParameter(dbg ? dbg.UNMASKED_RENDERER_WEBGL : state.gl.RENDERER);
     const tensors = await loadWeights(manifest);
-    state.renderer = new Renderer(state.gl, manifest, tensors);
+    state.renderer = new Renderer(state.gl, manifest, tensors, { policyWeights: opts.policy });
+    api.policyWeights = state.renderer.policyWeights;
     state.sampler = sampler;
     api.sampler = sampler;
     state.controls = new OrbitControls(opts.c2w ?? cam.c2w, cam.target, cam.up);

@@ -8,7 +8,7 @@
 // target; a display pass shows it (or its samples-per-pixel heat map) on the canvas.
 
 import { compile, checkCapabilities, framebuffer, texture2D, texture3D, uniformBuffer, ViewerError } from "./gl.js";
-import { DISPLAY_FS, FULLSCREEN_VS, fieldLayout, marchFS, policyFS, policyLayout } from "./shaders.js";
+import { DISPLAY_FS, FULLSCREEN_VS, fieldLayout, marchFS, policyBlocks, policyFS, policyLayout } from "./shaders.js";
 
 const pow2AtLeast = (n) => 2 ** Math.ceil(Math.log2(Math.max(n, 1)));
 
@@ -34,7 +34,8 @@ function tiles(W, out, inp, skip = 0) {
 }
 
 export class Renderer {
-  constructor(gl, manifest, tensors) {
+  /** options.policyWeights: "auto" (uniform blocks where they fit, else a texture), "uniform" or "texture". */
+  constructor(gl, manifest, tensors, options = {}) {
     this.gl = gl;
     this.manifest = manifest;
     this.modes = manifest.sampler.modes;
@@ -97,7 +98,22 @@ export class Renderer {
         else data.set(b, L.bias * 4);
       }
       this.policyTex = texture2D(gl, gl.RGBA32F, gl.RGBA, gl.FLOAT, this.policyWidth, h, data);
+      const want = options.policyWeights ?? "auto";
+      this.policyUbo = want === "texture" ? null
+        : policyBlocks(manifest, gl.getParameter(gl.MAX_UNIFORM_BLOCK_SIZE), gl.getParameter(gl.MAX_FRAGMENT_UNIFORM_BLOCKS));
+      if (want === "uniform" && !this.policyUbo) throw new ViewerError("the policy does not fit this GPU's uniform blocks");
+      if (this.policyUbo) {
+        const U = this.policyUbo;
+        const full = U.layers.map((L) => tiles(tensors.float(`${L.name}.weight`), L.out, L.in + L.skip, L.skip));
+        this.policyBuffers = U.blocks.map((b) => {
+          const in4 = U.layers[b.layer].in4;
+          return uniformBuffer(gl, full[b.layer].subarray(b.o0 * in4 * 16, b.o1 * in4 * 16));
+        });
+        this.policyBias = new Float32Array(Math.max(U.nBias4, 1) * 4);
+        U.layers.forEach((L) => { if (L.biasVec !== undefined) this.policyBias.set(tensors.float(`${L.name}.bias`), L.biasVec * 4); });
+      }
     }
+    this.policyWeights = this.policyUbo ? "uniform" : this.policyTex ? "texture" : null;
     this.display = compile(gl, FULLSCREEN_VS, DISPLAY_FS, "display");
     this.vao = gl.createVertexArray();
   }
@@ -111,7 +127,10 @@ export class Renderer {
         const idx = gl.getUniformBlockIndex(march.program, blk.name);
         if (idx !== gl.INVALID_INDEX) gl.uniformBlockBinding(march.program, idx, i);
       });
-      const policy = mode === "ppo" ? compile(gl, FULLSCREEN_VS, policyFS(this.manifest, this.policyWidth), "policy pass") : null;
+      const policy = mode === "ppo" ? compile(gl, FULLSCREEN_VS, policyFS(this.manifest, this.policyWidth, this.policyUbo), "policy pass") : null;
+      if (policy && this.policyUbo) {
+        this.policyUbo.blocks.forEach((b, i) => gl.uniformBlockBinding(policy.program, gl.getUniformBlockIndex(policy.program, b.name), i));
+      }
       this.programs[mode] = { march, policy };
     }
     return this.programs[mode];
@@ -201,9 +220,14 @@ export class Renderer {
       gl.useProgram(p.program);
       this.setCamera(p.uniforms, cam);
       gl.uniform4fv(p.uniforms.uPolicyBias0, this.policyBias0(cam.c2w));
-      gl.activeTexture(gl.TEXTURE0);
-      gl.bindTexture(gl.TEXTURE_2D, this.policyTex);
-      gl.uniform1i(p.uniforms.uPolicy, 0);
+      if (this.policyUbo) {
+        this.policyBuffers.forEach((b, i) => gl.bindBufferBase(gl.UNIFORM_BUFFER, i, b));
+        gl.uniform4fv(p.uniforms.uPolicyBias, this.policyBias);
+      } else {
+        gl.activeTexture(gl.TEXTURE0);
+        gl.bindTexture(gl.TEXTURE_2D, this.policyTex);
+        gl.uniform1i(p.uniforms.uPolicy, 0);
+      }
       gl.activeTexture(gl.TEXTURE1);
       gl.bindTexture(gl.TEXTURE_3D, this.gridTex);
       gl.uniform1i(p.uniforms.uGrid, 1);
@@ -221,6 +245,7 @@ export class Renderer {
     for (const t of [this.hashTex, this.gridTex, this.policyTex, ...(this.targets?.textures ?? [])]) if (t) gl.deleteTexture(t);
     for (const f of this.targets?.fbs ?? []) gl.deleteFramebuffer(f);
     for (const b of this.fieldBlocks) gl.deleteBuffer(b.buffer);
+    for (const b of this.policyBuffers ?? []) gl.deleteBuffer(b);
     for (const p of Object.values(this.programs)) {
       gl.deleteProgram(p.march.program);
       if (p.policy) gl.deleteProgram(p.policy.program);

@@ -12,8 +12,8 @@
 //
 // MLP weights live in uniform blocks as mat4 tiles (tile (o, i) holds W[4o..4o+3, 4i..4i+3], column
 // major): every pixel reads the same weight at the same time, which is what uniform memory is for.
-// The policy is too big for uniform blocks (~300 KB) and runs once per pixel, so its tiles sit in
-// an RGBA32F texture instead.
+// The policy (~300 KB) goes to uniform blocks too where the GPU allows 64 KiB blocks (desktop GPUs,
+// SwiftShader), else its tiles sit in an RGBA32F texture.
 
 export const HEADER = `#version 300 es
 precision highp float;
@@ -237,13 +237,31 @@ export function policyLayout(manifest) {
   return { layers, texels: texel, nPos };
 }
 
-function policyCode(manifest, width) {
-  const p = manifest.sampler.ppo;
+/**
+ * The policy's weights in uniform blocks where the GPU allows (every pixel reads the same weight at
+ * the same time: a broadcast from uniform memory, not a texel fetch). Each layer's output rows are
+ * split into blocks of at most `maxBlockBytes`; null where they would need more than `maxBlocks`.
+ */
+export function policyBlocks(manifest, maxBlockBytes, maxBlocks) {
+  const { layers } = policyLayout(manifest);
+  const blocks = [];
+  let bias = 0;
+  for (const [li, L] of layers.entries()) {
+    const rows = Math.floor(maxBlockBytes / (L.in4 * 64));
+    if (rows < 1) return null;
+    for (let o0 = 0; o0 < L.out4; o0 += rows) {
+      blocks.push({ name: `PB${blocks.length}`, layer: li, o0, o1: Math.min(L.out4, o0 + rows) });
+    }
+    if (li > 0) { L.biasVec = bias; bias += L.out4; }
+  }
+  if (blocks.length > maxBlocks) return null;
+  return { blocks, layers, nBias4: bias };
+}
+
+function policyCode(manifest, width, ubo) {
+  if (ubo) return policyUboCode(manifest, ubo) + policyMain(manifest, policyLayout(manifest).layers);
   const K = manifest.sampler.n_bins;
   const { layers } = policyLayout(manifest);
-  const nDir = 3 * (1 + 2 * p.dir_freqs);
-  const extra = p.occupancy_state === "none" ? 0 : K;
-  const in4 = layers[0].in4;
   const shift = Math.log2(width);
   let code = `
 uniform sampler2D uPolicy;            // RGBA32F tiles
@@ -266,7 +284,46 @@ void player${li}(in vec4 x[${L.in4}], out vec4 y[${L.out4}]${last ? `, in uint a
 }
 `;
   });
-  code += `
+  return code + policyMain(manifest, layers);
+}
+
+function policyUboCode(manifest, ubo) {
+  const K = manifest.sampler.n_bins;
+  const words = Math.ceil(K / 32);
+  const { blocks, layers, nBias4 } = ubo;
+  let code = `
+uniform vec4 uPolicyBias0[${layers[0].out4}];   // first bias + W[:, origin] @ Fourier(origin)
+uniform vec4 uPolicyBias[${Math.max(nBias4, 1)}];
+${blocks.map((b) => `layout(std140) uniform ${b.name} { mat4 w${b.name}[${(b.o1 - b.o0) * layers[b.layer].in4}]; };`).join("\n")}
+`;
+  layers.forEach((L, li) => {
+    const last = li === layers.length - 1;
+    code += `
+void player${li}(in vec4 x[${L.in4}], out vec4 y[${L.out4}]${last ? `, in uint allowed[${words}]` : ""}) {`;
+    for (const b of blocks.filter((blk) => blk.layer === li)) {
+      code += `
+  for (int o = ${b.o0}; o < ${b.o1}; o++) {${last ? `
+    if (((allowed[o >> 3] >> uint((o & 7) * 4)) & 15u) == 0u) { y[o] = vec4(-1e30); continue; }` : ""}
+    vec4 acc = ${li === 0 ? "uPolicyBias0[o]" : `uPolicyBias[${L.biasVec} + o]`};
+    for (int i = 0; i < ${L.in4}; i++) acc += w${b.name}[(o - ${b.o0}) * ${L.in4} + i] * x[i];
+    y[o] = ${L.relu ? "max(acc, vec4(0.0))" : "acc"};
+  }`;
+    }
+    code += `
+}
+`;
+  });
+  return code;
+}
+
+function policyMain(manifest, layers) {
+  const p = manifest.sampler.ppo;
+  const K = manifest.sampler.n_bins;
+  const nDir = 3 * (1 + 2 * p.dir_freqs);
+  const extra = p.occupancy_state === "none" ? 0 : K;
+  const in4 = layers[0].in4;
+  const words = Math.ceil(K / 32);
+  return `
 const int NBINS = ${K};
 const float THRESHOLD = ${f(p.threshold)};
 layout(location = 0) out uvec4 oMask0;
@@ -319,14 +376,13 @@ ${layers.map((L, li) => `  vec4 x${li + 1}[${L.out4}]; player${li}(x${li}, x${li
   oMask1 = uvec4(bits[4], bits[5], bits[6], bits[7]);
 }
 `;
-  return code;
 }
 
 // --------------------------------------------------------------------------- programs
 
 /** Fragment shader of the policy pass (PPO mode only). */
-export function policyFS(manifest, policyWidth) {
-  return HEADER + CAMERA + gridCode(manifest.sampler.occupancy.resolution) + policyCode(manifest, policyWidth);
+export function policyFS(manifest, policyWidth, ubo = null) {
+  return HEADER + CAMERA + gridCode(manifest.sampler.occupancy.resolution) + policyCode(manifest, policyWidth, ubo);
 }
 
 /** Fragment shader of the marching pass for one sampler mode: "uniform", "occupancy" or "ppo".
