@@ -1,10 +1,11 @@
 """Frame time of the WebGL2 viewer in headless Chromium, per sampler, in one browser session.
 
-    python benchmarks/browser_frame_time.py --run RUN [--size 100] [--frames 5] [--uniform-frames 2]
+    python benchmarks/browser_frame_time.py --run RUN [--size 100] [--frames 3] [--rounds 3] [--uniform-frames 2]
 
 Exports RUN to a bundle (or takes --bundle), serves it on loopback, opens the viewer at the bundle's
 default camera at SIZE x SIZE and times each sampler with ``ppoNerf.benchmark`` (each frame: all
-passes plus a one-pixel read-back that waits for the GPU; one warm-up frame first). Also renders the
+passes plus a one-pixel read-back that waits for the GPU; one warm-up frame first), in rounds that
+alternate the samplers; the median over all of a sampler's frames is reported. Also renders the
 same camera with the PyTorch reference of the bundle and reports PSNR and samples per pixel of the two,
 and the shader cost per pixel (texture fetches, multiply-adds) with what 800x800 at 60 fps would need.
 Writes JSON (--output) and prints a markdown table.
@@ -86,7 +87,8 @@ def main(argv=None) -> int:
     src.add_argument("--bundle", type=Path)
     ap.add_argument("--size", type=int, default=100, help="frame width = height in pixels")
     ap.add_argument("--samplers", default="ppo,uniform,occupancy")
-    ap.add_argument("--frames", type=int, default=5, help="timed frames per sampler")
+    ap.add_argument("--frames", type=int, default=3, help="timed frames per sampler and round")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds over the samplers (uniform: first round only)")
     ap.add_argument("--uniform-frames", type=int, default=2, help="timed frames of the (slow) uniform sampler")
     ap.add_argument("--output", type=Path, default=None, help="JSON to write")
     ap.add_argument("--policy-weights", default="auto", choices=["auto", "uniform", "texture"],
@@ -112,30 +114,37 @@ def main(argv=None) -> int:
         page.wait_ready(600)
         gpu = page.page.evaluate("() => ppoNerf.gpu")
         policy_weights = page.page.evaluate("() => ppoNerf.policyWeights")
-        for s in samplers:
-            frames = args.uniform_frames if s == "uniform" else args.frames
-            t = time.perf_counter()
-            r = page.benchmark(frames, s, timeout_s=3600)
-            png = page.snapshot_png()
-            import imageio.v2 as imageio
+        # Rounds alternate the samplers so that a drift of the (shared, noisy) machine hits them alike;
+        # the slow uniform sampler runs in the first round only.
+        frames_ms: dict[str, list] = {s: [] for s in samplers}
+        spp: dict[str, float] = {}
+        for rnd in range(args.rounds):
+            for s in samplers:
+                if s == "uniform" and rnd > 0:
+                    continue
+                r = page.benchmark(args.uniform_frames if s == "uniform" else args.frames, s, timeout_s=3600)
+                frames_ms[s] += r["framesMs"]
+                spp[s] = r["samplesPerPixel"]
+                print(f"round {rnd + 1}: {s:10s} median {r['medianMs']:9.1f} ms, {r['samplesPerPixel']:.2f} samples/px",
+                      flush=True)
+        import imageio.v2 as imageio
 
-            img = imageio.imread(io.BytesIO(png))[..., :3]
+        for s in samplers:
+            page.benchmark(1, s, timeout_s=3600)  # leave this sampler's frame for the snapshot
+            img = imageio.imread(io.BytesIO(page.snapshot_png()))[..., :3]
             _, model = load_bundle(bundle, s)
             out = render_view(model, single_camera(torch.tensor(c2w).view(4, 4), n, n, fov), 0, model.field.aabb,
                               torch.tensor(m["scene"]["background"]))
             ref = (out["rgb"].numpy() * 255 + 0.5).astype(np.uint8)
-            cost = pixel_cost(m, s, r["samplesPerPixel"])
+            cost = pixel_cost(m, s, spp[s])
             results.append({
-                "sampler": s, "frames": frames, "median_ms": r["medianMs"], "frames_ms": r["framesMs"],
-                "samples_per_pixel": r["samplesPerPixel"],
+                "sampler": s, "frames": len(frames_ms[s]), "median_ms": statistics.median(frames_ms[s]),
+                "frames_ms": frames_ms[s], "samples_per_pixel": spp[s],
                 "pytorch_samples_per_pixel": float(out["samples_per_ray"].float().mean()),
                 "psnr_vs_pytorch": float(psnr(torch.from_numpy(img / 255.0), torch.from_numpy(ref / 255.0))),
                 "fetches_per_pixel": cost["fetches"], "macs_per_pixel": cost["macs"],
                 "policy_weight_reads_per_pixel": cost["policy_weight_reads"], "policy_weights": policy_weights,
-                "wall_s": time.perf_counter() - t,
             })
-            print(f"{s:10s} median {r['medianMs']:9.1f} ms over {frames} frames, {r['samplesPerPixel']:.2f} samples/px",
-                  flush=True)
     by = {r["sampler"]: r for r in results}
     px_rate = 800 * 800 * 60
     for r in results:
