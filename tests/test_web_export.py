@@ -116,7 +116,10 @@ def test_cli_export_and_errors(tiny_ppo_run, tmp_path, capsys):
     assert main(["export", "--run", str(tmp_path / "nope"), "--output", str(tmp_path / "c")]) == 2
     assert "run folder not found" in capsys.readouterr().err
     assert main(["view", "--bundle", str(tmp_path / "nope")]) == 2
-    assert "nope" in capsys.readouterr().err
+    assert "nope: bundle folder not found" in capsys.readouterr().err
+    (tmp_path / "b" / "weights.bin").write_bytes(b"short")
+    assert main(["view", "--bundle", str(tmp_path / "b")]) == 2
+    assert "weights.bin: 5 bytes, the manifest says" in capsys.readouterr().err
 
 
 def test_bundle_for_run_reexports_when_stale(tiny_ppo_run, tmp_path):

@@ -155,3 +155,12 @@ def test_live_bundle_reloads_when_reexported(tiny_ppo_run, browser, tmp_path):
             assert "step" in page.page.inner_text("#stats")
         finally:
             page.page.close()
+
+
+def test_file_url_says_to_use_a_server(bundle, browser):
+    page = open_viewer(browser, (bundle / "index.html").as_uri())
+    try:
+        with pytest.raises(Exception, match="through a web server"):
+            page.wait_ready(TIMEOUT)
+    finally:
+        page.page.close()

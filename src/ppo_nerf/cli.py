@@ -94,7 +94,10 @@ def cmd_export(args) -> int:
 def cmd_view(args) -> int:
     from ppo_nerf.web.live import bundle_for_run, serve_until_interrupted
 
+    from ppo_nerf.web.bundle import check_bundle
+
     bundle = Path(args.bundle) if args.bundle else bundle_for_run(Path(args.run))
+    check_bundle(bundle)
     serve_until_interrupted(bundle, host=args.host, port=args.port, open_browser=not args.no_browser)
     return 0
 

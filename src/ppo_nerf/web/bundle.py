@@ -45,6 +45,23 @@ def read_manifest(bundle: Path) -> dict:
     return manifest
 
 
+def check_bundle(bundle: Path) -> dict:
+    """The manifest of a bundle whose files are all there (weights.bin of the stated size); raises BundleError."""
+    bundle = Path(bundle)
+    if not bundle.is_dir():
+        raise BundleError(f"{bundle}: bundle folder not found")
+    manifest = read_manifest(bundle)
+    for name in ("index.html", "main.js"):
+        if not (bundle / name).is_file():
+            raise BundleError(f"{bundle / name}: missing (export the run again)")
+    weights = bundle / manifest["weights"]["file"]
+    size = weights.stat().st_size if weights.is_file() else None
+    if size != manifest["weights"]["bytes"]:
+        raise BundleError(f"{weights}: {'missing' if size is None else f'{size} bytes'}, the manifest says "
+                          f"{manifest['weights']['bytes']}")
+    return manifest
+
+
 def read_tensors(bundle: Path, manifest: dict, verify: bool = True) -> dict[str, np.ndarray]:
     path = Path(bundle) / manifest["weights"]["file"]
     try:

@@ -56,6 +56,9 @@ def serve_until_interrupted(bundle: Path, host: str = "127.0.0.1", port: int = 7
                             fallback: bool = False) -> None:
     server = start_server(bundle, host, port, fallback)
     print(f"viewer: {server.url}   (serving {bundle}; Ctrl-C to stop)", flush=True)
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"note: listening on {host}, reachable from other machines; the viewer's SHA-256 check of "
+              f"weights.bin needs https or localhost (elsewhere it is skipped)", flush=True)
     if open_browser and can_open_browser():
         webbrowser.open(server.url)
     try:
