@@ -92,9 +92,8 @@ def cmd_export(args) -> int:
 
 
 def cmd_view(args) -> int:
-    from ppo_nerf.web.live import bundle_for_run, serve_until_interrupted
-
     from ppo_nerf.web.bundle import check_bundle
+    from ppo_nerf.web.live import bundle_for_run, serve_until_interrupted
 
     bundle = Path(args.bundle) if args.bundle else bundle_for_run(Path(args.run))
     check_bundle(bundle)
@@ -145,7 +144,7 @@ def cmd_demo(args) -> int:
     run = root / f"run-{args.preset}"
     print(f"[1/5] making a procedural scene in {scene}")
     make_scene(scene, n_train=60, n_val=4, n_test=8, resolution=args.resolution, seed=0)
-    print(f"[2/4] training {args.preset} for {args.max_time:.0f} s on {args.device} -> {run}")
+    print(f"[2/5] training {args.preset} for {args.max_time:.0f} s on {args.device} -> {run}")
     cfg = preset(args.preset)
     cfg.data, cfg.device = str(scene), args.device
     cfg.train.max_steps, cfg.train.max_time = 10 ** 9, args.max_time
