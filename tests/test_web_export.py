@@ -78,9 +78,12 @@ def test_reexport_over_a_bundle_and_refuse_other_folders(tiny_ppo_run, tmp_path)
     other = tmp_path / "notes"
     other.mkdir()
     (other / "mine.txt").write_text("keep me")
-    with pytest.raises(Exception, match="holds no manifest.json"):
+    with pytest.raises(Exception, match="is not a ppo-nerf-web bundle"):
         export_run(tiny_ppo_run, other)
-    assert (other / "mine.txt").read_text() == "keep me"
+    (other / "manifest.json").write_text('{"name": "some web app"}')  # a PWA's manifest is not ours
+    with pytest.raises(Exception, match="is not a ppo-nerf-web bundle"):
+        export_run(tiny_ppo_run, other)
+    assert (other / "mine.txt").read_text() == "keep me" and not (other / "index.html").exists()
 
 
 def test_corrupt_bundles_name_the_file(bundle, tmp_path):
@@ -101,6 +104,12 @@ def test_corrupt_bundles_name_the_file(bundle, tmp_path):
         load_bundle(b)
     (b / "manifest.json").write_text("{broken")
     with pytest.raises(BundleError, match="malformed JSON"):
+        load_bundle(b)
+    (b / "manifest.json").write_text("[1]")
+    with pytest.raises(BundleError, match="not a JSON object"):
+        load_bundle(b)
+    (b / "manifest.json").write_text('{"format": "ppo-nerf-web", "format_version": 1}')
+    with pytest.raises(BundleError, match="incomplete manifest"):
         load_bundle(b)
     with pytest.raises(BundleError, match="sampler 'ppo' is not in this bundle"):
         m = json.loads((bundle / "manifest.json").read_text())

@@ -152,7 +152,24 @@ def test_live_bundle_reloads_when_reexported(tiny_ppo_run, browser, tmp_path):
                 model.field.color_mlp[-1].bias.add_(1.0)
             export_model(model, info, cfg.background, b, step + 1, {"run": "test"}, live=True)
             page.page.wait_for_function(f"() => ppoNerf.step === {step + 1}", timeout=TIMEOUT * 1000)
-            assert "step" in page.page.inner_text("#stats")
+            assert "(training)" in page.page.inner_text("#stats")
+            # the end of training: a final non-live export with the same weights stops the polling
+            export_model(model, info, cfg.background, b, step + 1, {"run": "test"}, live=False)
+            page.page.wait_for_function("() => document.getElementById('stats').textContent.includes('training ended')",
+                                        timeout=TIMEOUT * 1000)
+        finally:
+            page.page.close()
+
+
+def test_missing_module_is_reported(bundle, browser, tmp_path):
+    b = tmp_path / "b"
+    shutil.copytree(bundle, b)
+    (b / "renderer.js").unlink()
+    with BundleServer(b, port=0) as srv:
+        page = open_viewer(browser, srv.url)
+        try:
+            with pytest.raises(Exception, match="could not be loaded"):
+                page.wait_ready(TIMEOUT)
         finally:
             page.page.close()
 

@@ -153,11 +153,15 @@ def cmd_demo(args) -> int:
     report = evaluate(run, run / "eval" / "test.json", device=args.device)
     print("[4/5] rendering an orbit video")
     video = render(run, run / "orbit.mp4", device=args.device, n_frames=48)
-    print("[5/5] exporting the web bundle")
-    from ppo_nerf.web.export import export_run, format_summary
+    bundle = None
+    if cfg.model.field_type == "ngp":
+        print("[5/5] exporting the web bundle")
+        from ppo_nerf.web.export import export_run, format_summary
 
-    bundle = run / "bundle"
-    print(format_summary(export_run(run, bundle)))
+        bundle = run / "bundle"
+        print(format_summary(export_run(run, bundle)))
+    else:
+        print(f"[5/5] no web bundle: {args.preset} is not a hash-grid preset")
     r = report["results"]
     print("\ndone:")
     print(f"  scene        {scene}")
@@ -166,11 +170,13 @@ def cmd_demo(args) -> int:
           f"{r['samples_per_ray']:.1f} samples/ray, {r['render_seconds_per_image']:.3f} s/image")
     print(f"  test renders {run / 'eval' / 'test_images'}")
     print(f"  video        {video}")
-    print(f"  web bundle   {bundle}   (ppo-nerf view --bundle {bundle})")
-    if not args.no_view:
+    if bundle is not None:
+        print(f"  web bundle   {bundle}   (ppo-nerf view --bundle {bundle})")
+    if bundle is not None and not args.no_view:
         from ppo_nerf.web.live import serve_until_interrupted
 
-        serve_until_interrupted(bundle, host=args.host, port=args.port, open_browser=True, fallback=True)
+        serve_until_interrupted(bundle, host=args.host, port=args.port, open_browser=not args.no_browser,
+                                fallback=True)
     return 0
 
 

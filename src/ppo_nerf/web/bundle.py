@@ -39,9 +39,21 @@ def read_manifest(bundle: Path) -> dict:
         raise BundleError(f"{path}: missing (is {bundle} a bundle made by `ppo-nerf export`?)") from None
     except json.JSONDecodeError as e:
         raise BundleError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise BundleError(f"{path}: cannot be read ({e})") from None
+    if not isinstance(manifest, dict):
+        raise BundleError(f"{path}: not a JSON object")
     if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
         raise BundleError(f"{path}: not a {FORMAT} v{FORMAT_VERSION} manifest "
                           f"(format {manifest.get('format')!r}, version {manifest.get('format_version')!r})")
+    missing = [k for k in ("scene", "camera", "field", "sampler", "tensors", "weights") if k not in manifest]
+    w = manifest.get("weights")
+    if not missing and not (isinstance(w, dict) and all(k in w for k in ("file", "bytes", "sha256"))):
+        missing = ["weights.file/bytes/sha256"]
+    if missing:
+        raise BundleError(f"{path}: incomplete manifest, no {', '.join(missing)}")
+    if Path(w["file"]).name != w["file"]:
+        raise BundleError(f"{path}: weights file {w['file']!r} must be a plain file name in the bundle")
     return manifest
 
 
@@ -68,6 +80,8 @@ def read_tensors(bundle: Path, manifest: dict, verify: bool = True) -> dict[str,
         blob = path.read_bytes()
     except FileNotFoundError:
         raise BundleError(f"{path}: missing") from None
+    except OSError as e:
+        raise BundleError(f"{path}: cannot be read ({e})") from None
     if len(blob) != manifest["weights"]["bytes"]:
         raise BundleError(f"{path}: {len(blob)} bytes, the manifest says {manifest['weights']['bytes']} (truncated?)")
     if verify and hashlib.sha256(blob).hexdigest() != manifest["weights"]["sha256"]:

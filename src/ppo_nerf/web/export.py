@@ -16,7 +16,6 @@ import gzip
 import hashlib
 import json
 import math
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
@@ -190,11 +189,19 @@ def _group_bytes(tensors: dict) -> dict:
     return parts
 
 
+def _is_bundle_manifest(path: Path) -> bool:
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(m, dict) and m.get("format") == FORMAT
+
+
 def _check_output(output: Path) -> None:
     if output.exists() and not output.is_dir():
         raise PPONeRFError(f"{output}: exists and is not a folder")
-    if output.is_dir() and any(output.iterdir()) and not (output / "manifest.json").is_file():
-        raise PPONeRFError(f"{output}: folder is not empty and holds no manifest.json; refusing to write a "
+    if output.is_dir() and any(output.iterdir()) and not _is_bundle_manifest(output / "manifest.json"):
+        raise PPONeRFError(f"{output}: folder is not empty and is not a {FORMAT} bundle; refusing to write a "
                            f"bundle over other files (pick an empty or new --output)")
 
 
@@ -205,9 +212,14 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 def copy_viewer(output: Path) -> None:
+    """The viewer's files, each written atomically and only where it differs (a live bundle is re-exported
+    while a page may be loading it)."""
     for src in sorted(STATIC_DIR.iterdir()):
         if src.is_file() and src.suffix in (".html", ".js", ".css", ".svg", ".png"):
-            shutil.copyfile(src, output / src.name)
+            data = src.read_bytes()
+            dst = output / src.name
+            if not dst.is_file() or dst.read_bytes() != data:
+                _write_atomic(dst, data)
 
 
 def export_model(model: NGPModel, info: dict, background, output: Path, step: int, source: dict,

@@ -8,6 +8,7 @@ and reloads the weights whenever their checksum changes.
 from __future__ import annotations
 
 import os
+import socket
 import sys
 import time
 import webbrowser
@@ -33,10 +34,18 @@ def start_server(bundle: Path, host: str, port: int, fallback: bool = False) -> 
     """A started server; with ``fallback`` a busy port is replaced by a free one."""
     try:
         return BundleServer(bundle, host=host, port=port).start()
-    except PPONeRFError:
-        if not fallback:
+    except PPONeRFError as e:
+        if not fallback or "in use" not in str(e).lower():
             raise
         return BundleServer(bundle, host=host, port=0).start()
+
+
+def check_host(host: str) -> None:
+    """Fails early (before minutes of training) on an address that cannot be bound."""
+    try:
+        socket.getaddrinfo(host, None)
+    except OSError as e:
+        raise PPONeRFError(f"--host {host}: not an address of this machine ({e})") from None
 
 
 def bundle_for_run(run_dir: Path, quiet: bool = False) -> Path:
@@ -74,12 +83,13 @@ class LivePreview:
     """``on_step`` callback of the trainer: re-exports the model to RUN/live-bundle every ``every`` seconds."""
 
     def __init__(self, run_dir: Path, cfg, host: str = "127.0.0.1", port: int = 7007, every: float = 15.0,
-                 open_browser: bool = True):
+                 open_browser: bool = True, linger: float = 3.0):
         self.run_dir = Path(run_dir)
         self.bundle = self.run_dir / "live-bundle"
         self.cfg = cfg
-        self.host, self.port, self.every, self.open_browser = host, port, every, open_browser
+        self.host, self.port, self.every, self.open_browser, self.linger = host, port, every, open_browser, linger
         self.server: Optional[BundleServer] = None
+        check_host(host)
         self.last = -float("inf")
         self.export_seconds = 0.0
 
@@ -105,6 +115,7 @@ class LivePreview:
         """Last export from the saved checkpoint (not live: the page stops polling), then stop serving."""
         if list_checkpoints(self.run_dir) and self.server is not None:
             export_run(self.run_dir, self.bundle)
+            time.sleep(self.linger)  # an open page polls every 2 s: let it see the final, non-live manifest
         if self.server is not None:
             self.server.stop()
             print(f"live viewer stopped (exports took {self.export_seconds:.1f} s of training); view the run again "

@@ -92,9 +92,11 @@ function renderFrame(measureSpp) {
 }
 
 function updateStats() {
+  if (api.frameMs === null) return;
   const fps = api.frameMs ? 1000 / api.frameMs : 0;
   const spp = api.samplesPerPixel === null ? "–" : api.samplesPerPixel.toFixed(2);
-  const step = api.step === null ? "" : ` · step ${api.step}${state.manifest.live ? " (training)" : ""}`;
+  const phase = state.manifest.live ? " (training)" : state.ended ? " (training ended)" : "";
+  const step = api.step === null ? "" : ` · step ${api.step}${phase}`;
   $("stats").textContent = `${api.frameMs.toFixed(1)} ms · ${fps.toFixed(1)} fps · ${spp} samples/px\n` +
     `${state.sampler} · ${api.width}×${api.height}${step}`;
   $("legend").hidden = !state.heat;
@@ -181,19 +183,40 @@ async function loadWeights(manifest) {
 
 /** In a live bundle (`ppo-nerf train --view`) the manifest changes as training goes on. */
 async function pollLive() {
+  let m = null;
   try {
-    const m = await fetchManifest();
-    if (m.weights.sha256 !== state.manifest.weights.sha256) {
-      const tensors = await loadWeights(m);
-      const renderer = new Renderer(state.gl, m, tensors, { policyWeights: state.opts.policy });
-      state.renderer.dispose();
-      state.renderer = renderer;
-      state.manifest = m;
-      api.step = m.source.step;
-      state.dirty = true;
-    }
+    m = await fetchManifest();
+    state.liveFailures = 0;
   } catch (e) {
-    console.warn(`live update skipped: ${e.message}`); // the next poll retries (a half-written export, say)
+    // three misses in a row: the server is gone, i.e. training ended
+    state.liveFailures = (state.liveFailures ?? 0) + 1;
+    if (state.liveFailures >= 3) {
+      state.manifest = { ...state.manifest, live: false };
+      state.ended = true;
+      updateStats();
+    }
+  }
+  const sha = m?.weights?.sha256;
+  if (m && sha !== state.renderer.manifest.weights.sha256 && sha !== state.failedSha) {
+    const old = state.renderer;
+    try {
+      state.renderer = new Renderer(state.gl, m, await loadWeights(m), { policyWeights: state.opts.policy });
+      renderFrame(true); // the swap is complete once the new renderer has a frame
+      old.dispose();
+      api.policyWeights = state.renderer.policyWeights;
+    } catch (e) {
+      // a half-written export is retried at the next poll; a bundle this GPU cannot show is not
+      if (state.renderer !== old) state.renderer.dispose();
+      state.renderer = old;
+      if (e instanceof ViewerError && !/SHA-256|bytes/.test(e.message)) state.failedSha = sha;
+      console.warn(`live update skipped: ${e.message}`);
+    }
+  }
+  if (m) {
+    state.manifest = { ...state.renderer.manifest, live: m.live };
+    if (!m.live) state.ended = true;
+    api.step = state.renderer.manifest.source?.step ?? api.step;
+    state.dirty = true;
   }
   if (state.manifest.live) setTimeout(pollLive, 2000);
 }
@@ -222,7 +245,13 @@ function setupPanel() {
     a.download = `ppo-nerf-${state.sampler}.png`;
     a.click();
   });
-  $("legend-max").textContent = String(m.sampler.n_bins);
+  // ticks at 0, 1, 4, 16, 64 and n_bins on the heat map's log scale
+  const ticks = $("legend").querySelectorAll(".ticks span");
+  [0, 1, 4, 16, 64, m.sampler.n_bins].forEach((v, i) => {
+    ticks[i].textContent = String(v);
+    ticks[i].style.left = `${(100 * Math.log(1 + v) / Math.log(1 + m.sampler.n_bins)).toFixed(1)}%`;
+    ticks[i].hidden = v > m.sampler.n_bins;
+  });
   $("panel").hidden = false;
   $("overlay").hidden = state.opts.overlay === false;
 }
@@ -240,7 +269,7 @@ async function main() {
     state.manifest = manifest;
     api.step = manifest.source?.step ?? null;
     const cam = manifest.camera;
-    opts.fixed = opts.c2w !== undefined || opts.width !== undefined;
+    opts.fixed = opts.c2w !== undefined || opts.width !== undefined || opts.height !== undefined;
     if (opts.fixed) {
       opts.width = opts.width ?? cam.width;
       opts.height = opts.height ?? cam.height;
