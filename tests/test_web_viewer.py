@@ -109,19 +109,28 @@ def test_bad_url_camera_is_reported(server, browser):
         page.page.close()
 
 
-def test_corrupt_weights_are_reported(bundle, browser, tmp_path):
+def assert_broken_copy_reported(bundle, browser, tmp_path, breaks, message):
+    """Serve a copy of the bundle broken by ``breaks(folder)``; the page must show ``message``."""
     b = tmp_path / "b"
     shutil.copytree(bundle, b)
-    data = bytearray((b / "weights.bin").read_bytes())
-    data[10] ^= 0xFF
-    (b / "weights.bin").write_bytes(bytes(data))
+    breaks(b)
     with BundleServer(b, port=0) as srv:
         page = open_viewer(browser, srv.url)
         try:
-            with pytest.raises(Exception, match="SHA-256 does not match"):
+            with pytest.raises(Exception, match=message):
                 page.wait_ready(TIMEOUT)
+            assert page.page.is_visible("#error")
         finally:
             page.page.close()
+
+
+def test_corrupt_weights_are_reported(bundle, browser, tmp_path):
+    def flip_a_byte(b):
+        data = bytearray((b / "weights.bin").read_bytes())
+        data[10] ^= 0xFF
+        (b / "weights.bin").write_bytes(bytes(data))
+
+    assert_broken_copy_reported(bundle, browser, tmp_path, flip_a_byte, "SHA-256 does not match")
 
 
 def test_no_webgl2_message(server, browser):
@@ -162,16 +171,7 @@ def test_live_bundle_reloads_when_reexported(tiny_ppo_run, browser, tmp_path):
 
 
 def test_missing_module_is_reported(bundle, browser, tmp_path):
-    b = tmp_path / "b"
-    shutil.copytree(bundle, b)
-    (b / "renderer.js").unlink()
-    with BundleServer(b, port=0) as srv:
-        page = open_viewer(browser, srv.url)
-        try:
-            with pytest.raises(Exception, match="could not be loaded"):
-                page.wait_ready(TIMEOUT)
-        finally:
-            page.page.close()
+    assert_broken_copy_reported(bundle, browser, tmp_path, lambda b: (b / "renderer.js").unlink(), "could not be loaded")
 
 
 def test_file_url_says_to_use_a_server(bundle, browser):

@@ -83,34 +83,35 @@ export class Renderer {
       this.gridTex = texture3D(gl, gl.RG8, gl.RG, gl.UNSIGNED_BYTE, occ.resolution, data);
     }
 
-    // policy: mat4 tiles (4 texels each) then biases, in an RGBA32F texture
+    // policy: mat4 tiles in uniform blocks where they fit, else in an RGBA32F texture (tiles of 4 texels, then biases)
     if (manifest.sampler.ppo) {
       const pl = policyLayout(manifest);
-      this.policyWidth = Math.min(4096, pow2AtLeast(Math.sqrt(pl.texels)));
-      const h = Math.ceil(pl.texels / this.policyWidth);
-      const data = new Float32Array(this.policyWidth * h * 4);
-      this.policyFirst = null;
-      for (const [li, L] of pl.layers.entries()) {
-        const W = tensors.float(`${L.name}.weight`);
-        const b = tensors.float(`${L.name}.bias`);
-        data.set(tiles(W, L.out, L.in + L.skip, L.skip), L.tile * 16);
-        if (li === 0) this.policyFirst = { W, b, out: L.out, inp: L.in + L.skip, nPos: pl.nPos, out4: L.out4 };
-        else data.set(b, L.bias * 4);
-      }
-      this.policyTex = texture2D(gl, gl.RGBA32F, gl.RGBA, gl.FLOAT, this.policyWidth, h, data);
+      const weights = pl.layers.map((L) => tensors.float(`${L.name}.weight`));
+      const biases = pl.layers.map((L) => tensors.float(`${L.name}.bias`));
+      const tiled = pl.layers.map((L, li) => tiles(weights[li], L.out, L.in + L.skip, L.skip));
+      const L0 = pl.layers[0];
+      this.policyFirst = { W: weights[0], b: biases[0], out: L0.out, inp: L0.in + L0.skip, nPos: pl.nPos, out4: L0.out4 };
       const want = options.policyWeights ?? "auto";
       this.policyUbo = want === "texture" ? null
         : policyBlocks(manifest, gl.getParameter(gl.MAX_UNIFORM_BLOCK_SIZE), gl.getParameter(gl.MAX_FRAGMENT_UNIFORM_BLOCKS));
       if (want === "uniform" && !this.policyUbo) throw new ViewerError("the policy does not fit this GPU's uniform blocks");
       if (this.policyUbo) {
         const U = this.policyUbo;
-        const full = U.layers.map((L) => tiles(tensors.float(`${L.name}.weight`), L.out, L.in + L.skip, L.skip));
         this.policyBuffers = U.blocks.map((b) => {
           const in4 = U.layers[b.layer].in4;
-          return uniformBuffer(gl, full[b.layer].subarray(b.o0 * in4 * 16, b.o1 * in4 * 16));
+          return uniformBuffer(gl, tiled[b.layer].subarray(b.o0 * in4 * 16, b.o1 * in4 * 16));
         });
         this.policyBias = new Float32Array(Math.max(U.nBias4, 1) * 4);
-        U.layers.forEach((L) => { if (L.biasVec !== undefined) this.policyBias.set(tensors.float(`${L.name}.bias`), L.biasVec * 4); });
+        U.layers.forEach((L, li) => { if (L.biasVec !== undefined) this.policyBias.set(biases[li], L.biasVec * 4); });
+      } else {
+        this.policyWidth = Math.min(4096, pow2AtLeast(Math.sqrt(pl.texels)));
+        const h = Math.ceil(pl.texels / this.policyWidth);
+        const data = new Float32Array(this.policyWidth * h * 4);
+        pl.layers.forEach((L, li) => {
+          data.set(tiled[li], L.tile * 16);
+          if (li > 0) data.set(biases[li], L.bias * 4);
+        });
+        this.policyTex = texture2D(gl, gl.RGBA32F, gl.RGBA, gl.FLOAT, this.policyWidth, h, data);
       }
     }
     this.policyWeights = this.policyUbo ? "uniform" : this.policyTex ? "texture" : null;
