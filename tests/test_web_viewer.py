@@ -4,7 +4,6 @@ Skipped with the reason where Playwright or Chromium is missing (.ci/run install
 """
 
 import io
-import json
 import shutil
 
 import imageio.v2 as imageio
