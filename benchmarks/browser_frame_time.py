@@ -28,9 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ppo_nerf.metrics import psnr
-from ppo_nerf.render_video import single_camera
-from ppo_nerf.views import render_view
+from ppo_nerf.eval.metrics import psnr
+from ppo_nerf.eval.render import render_view, single_camera
 from ppo_nerf.web.bundle import load_bundle, read_manifest
 from ppo_nerf.web.export import export_run, format_summary
 from ppo_nerf.web.headless import camera_hash, open_browser, open_viewer

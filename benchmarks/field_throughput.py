@@ -35,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))  # run from
 from ppo_nerf.encodings import hash_grid_fast  # noqa: E402
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding  # noqa: E402
 from ppo_nerf.encodings.spherical_harmonics import sh_encode  # noqa: E402
+from ppo_nerf.engine.optim import adam  # noqa: E402
 
 
 class TinyField(torch.nn.Module):
@@ -78,7 +79,7 @@ class Trainee:
         self.field = TinyField(cfg).to(device)
         groups = param_groups(self.field)
         if optim_kind == "fused":
-            self.opt = hash_grid_fast.make_optimizer(groups, lr=1e-2, betas=(0.9, 0.99))
+            self.opt = adam(groups, lr=1e-2, betas=(0.9, 0.99))
         else:  # the trainer's plain construction (foreach step by default)
             self.opt = torch.optim.Adam(groups, lr=1e-2, betas=(0.9, 0.99))
         self.backend = self.field.grid.backend_for(device)

@@ -16,8 +16,8 @@ import sys
 from pathlib import Path
 
 from ppo_nerf.configs import preset
-from ppo_nerf.evaluation import evaluate
-from ppo_nerf.training import train
+from ppo_nerf.engine.trainer import train
+from ppo_nerf.eval.evaluate import evaluate
 
 
 def lego_path() -> Path:

@@ -31,16 +31,45 @@ def tiny_scene(tmp_path_factory) -> Path:
     return make_scene(tmp_path_factory.mktemp("scene"), n_train=24, n_val=2, n_test=3, resolution=32, seed=0)
 
 
+def shrink_config(name: str, data: Path, steps: int, **overrides):
+    """Preset ``name`` shrunk to test size on ``data``: CPU, ``steps`` steps, T=2^14 hash tables, a
+    32^3 occupancy grid, 2^13 samples per step from 128 rays, a log line every 5 steps and PPO
+    rollouts of 256 rays. ``overrides`` set dotted config paths, e.g. ``{"train.min_rays": 8}``
+    (pass them as ``**{"train.min_rays": 8}``)."""
+    from ppo_nerf.configs import preset
+
+    cfg = preset(name)
+    cfg.data, cfg.device = str(data), "cpu"
+    cfg.train.max_steps = steps
+    cfg.train.log_every = 5
+    cfg.train.target_samples_per_step = 1 << 13
+    cfg.train.initial_rays = 128
+    cfg.model.ngp.grid.log2_hashmap_size = 14
+    cfg.model.sampler.occupancy.resolution = 32
+    cfg.model.sampler.ppo.occupancy.resolution = 32
+    cfg.model.sampler.ppo.rollout_rays = 256
+    for path, value in overrides.items():
+        *parents, leaf = path.split(".")
+        obj = cfg
+        for p in parents:
+            obj = getattr(obj, p)
+        if not hasattr(obj, leaf):
+            raise AttributeError(f"small_config: no config field {path}")
+        setattr(obj, leaf, value)
+    return cfg
+
+
+@pytest.fixture
+def small_config():
+    """``small_config(name, data, steps, **overrides)``: a preset at test size (``shrink_config``)."""
+    return shrink_config
+
+
 @pytest.fixture(scope="session")
 def tiny_ppo_run(tiny_scene, tmp_path_factory) -> Path:
-    """A ppo-nerf run trained for 60 steps on the tiny scene (hash table T=2^14), made once per session."""
-    from ppo_nerf.configs import preset
-    from ppo_nerf.training import train
+    """A ppo-nerf run trained for 60 steps on the tiny scene, made once per session."""
+    from ppo_nerf.engine.trainer import train
 
-    cfg = preset("ppo-nerf")
-    cfg.data, cfg.device, cfg.seed = str(tiny_scene), "cpu", 0
-    cfg.model.ngp.grid.log2_hashmap_size = 14
-    cfg.train.max_steps = 60
     run = tmp_path_factory.mktemp("ppo_run")
-    train(cfg, run, quiet=True)
+    train(shrink_config("ppo-nerf", tiny_scene, 60), run, quiet=True)
     return run

@@ -257,33 +257,47 @@ def test_error_malformed_json(tmp_path):
     assert "JSON object" in _error(tmp_path)
 
 
-def test_error_missing_keys(tmp_path):
-    _blender(tmp_path, frames=[{"file_path": "./train/r_0", "transform_matrix": _pose()}])
-    data = json.loads((tmp_path / "transforms_train.json").read_text())
+def _without_camera_angle(root: Path) -> Path:
+    _blender(root, frames=[{"file_path": "./train/r_0", "transform_matrix": _pose()}])
+    data = json.loads((root / "transforms_train.json").read_text())
     del data["camera_angle_x"]
-    (tmp_path / "transforms_train.json").write_text(json.dumps(data))
-    msg = _error(tmp_path)
-    assert "transforms_train.json" in msg and "camera_angle_x" in msg and "missing" in msg
+    (root / "transforms_train.json").write_text(json.dumps(data))
+    return root
 
-    frames = [{"file_path": "./train/r_0", "transform_matrix": _pose()}, {"file_path": "./train/r_1"}]
-    _blender(tmp_path, frames=frames)
-    msg = _error(tmp_path)
-    assert "frame 1" in msg and "transform_matrix" in msg and "missing" in msg
 
-    _blender(tmp_path, frames=[{"transform_matrix": _pose()}])
-    msg = _error(tmp_path)
-    assert "frame 0" in msg and "file_path" in msg
+def _frame_without_matrix(root: Path) -> Path:
+    _blender(root, frames=[{"file_path": "./train/r_0", "transform_matrix": _pose()}, {"file_path": "./train/r_1"}])
+    return root
 
-    (tmp_path / "transforms_train.json").write_text(json.dumps({"camera_angle_x": 0.5}))
-    assert "'frames'" in _error(tmp_path)
 
-    ngp = tmp_path / "ngp"
-    ngp.mkdir()
+def _frame_without_file_path(root: Path) -> Path:
+    _blender(root, frames=[{"transform_matrix": _pose()}])
+    return root
+
+
+def _without_frames(root: Path) -> Path:
+    (root / "transforms_train.json").write_text(json.dumps({"camera_angle_x": 0.5}))
+    return root
+
+
+def _ngp_frame_without_focal(root: Path) -> Path:
     frames = [{"file_path": "a.png", "transform_matrix": _pose(), "fl_x": 5.0} for _ in range(3)]
     del frames[2]["fl_x"]
-    (ngp / "transforms.json").write_text(json.dumps({"frames": frames}))
-    msg = _error(ngp)
-    assert "transforms.json" in msg and "frame 2" in msg and "fl_x" in msg
+    (root / "transforms.json").write_text(json.dumps({"frames": frames}))
+    return root
+
+
+@pytest.mark.parametrize("make, words", [
+    (_without_camera_angle, ("transforms_train.json", "camera_angle_x", "missing")),
+    (_frame_without_matrix, ("frame 1", "transform_matrix", "missing")),
+    (_frame_without_file_path, ("frame 0", "file_path")),
+    (_without_frames, ("'frames'",)),
+    (_ngp_frame_without_focal, ("transforms.json", "frame 2", "fl_x")),
+], ids=["no camera_angle_x", "frame without matrix", "frame without file_path", "no frames", "ngp frame without fl_x"])
+def test_error_missing_keys(tmp_path, make, words):
+    msg = _error(make(tmp_path))
+    for w in words:
+        assert w in msg, (w, msg)
 
 
 def test_error_missing_images(tmp_path):

@@ -5,15 +5,14 @@ import json
 import pytest
 import torch
 
-from ppo_nerf.configs import preset
-from ppo_nerf.evaluation import evaluate
-from ppo_nerf.fields.ngp import NGPField, NGPFieldConfig
 from ppo_nerf.encodings.hash_grid import HashGridConfig
+from ppo_nerf.engine.trainer import train
+from ppo_nerf.eval.evaluate import evaluate
+from ppo_nerf.fields.ngp import NGPField, NGPFieldConfig
 from ppo_nerf.models import NGPModel
 from ppo_nerf.rays import make_ray_bundle
 from ppo_nerf.samplers.ppo import PPOSampler, PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
-from ppo_nerf.training import train
 
 AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
 
@@ -76,28 +75,15 @@ def test_training_mode_samples_and_updates():
 
 
 @pytest.mark.parametrize("name", ["ppo-nerf", "ppo-nerf-paper"])
-def test_ppo_presets_train_a_few_steps(tiny_scene, tmp_path, name):
-    cfg = preset(name)
-    cfg.data, cfg.device = str(tiny_scene), "cpu"
-    cfg.train.max_steps = 3
-    cfg.model.ngp.grid.log2_hashmap_size = 14
-    cfg.model.sampler.ppo.occupancy.resolution = 32
-    cfg.model.sampler.ppo.rollout_rays = 64
-    cfg.train.target_samples_per_step = 1 << 12
-    cfg.train.initial_rays = 64
+def test_ppo_presets_train_a_few_steps(tiny_scene, tmp_path, name, small_config):
+    cfg = small_config(name, tiny_scene, 3, **{"model.sampler.ppo.rollout_rays": 64,
+                                                "train.target_samples_per_step": 1 << 12, "train.initial_rays": 64})
     summary = train(cfg, tmp_path / name, quiet=True)
     assert summary["steps"] == 3
 
 
-def test_short_ppo_run_samples_less_than_uniform_above_psnr_floor(tiny_scene, tmp_path):
-    cfg = preset("ppo-nerf")
-    cfg.data, cfg.device = str(tiny_scene), "cpu"
-    cfg.train.max_steps = 300
-    cfg.model.ngp.grid.log2_hashmap_size = 14
-    cfg.model.sampler.ppo.occupancy.resolution = 32
-    cfg.model.sampler.ppo.rollout_rays = 256
-    cfg.train.target_samples_per_step = 1 << 13
-    cfg.train.initial_rays = 128
+def test_short_ppo_run_samples_less_than_uniform_above_psnr_floor(tiny_scene, tmp_path, small_config):
+    cfg = small_config("ppo-nerf", tiny_scene, 300, **{"train.log_every": 50})
     train(cfg, tmp_path / "run", quiet=True)
     report = evaluate(tmp_path / "run", tmp_path / "eval.json", device="cpu", quiet=True, save_images=False)
     res = report["results"]

@@ -6,31 +6,16 @@ import pytest
 import torch
 
 from ppo_nerf.configs import PRESETS, RunConfig, config_from_dict, config_to_dict, preset
-from ppo_nerf.evaluation import evaluate
+from ppo_nerf.engine.trainer import train
+from ppo_nerf.eval.evaluate import evaluate
+from ppo_nerf.eval.render import render
 from ppo_nerf.pipeline import list_checkpoints, load_run
-from ppo_nerf.render_video import render
-from ppo_nerf.training import train
-
-
-def small(cfg: RunConfig, data, steps: int) -> RunConfig:
-    cfg.data = str(data)
-    cfg.device = "cpu"
-    cfg.train.max_steps = steps
-    cfg.train.log_every = 5
-    cfg.model.ngp.grid.log2_hashmap_size = 14
-    cfg.train.target_samples_per_step = 1 << 13
-    cfg.train.initial_rays = 128
-    cfg.model.sampler.occupancy.resolution = 32
-    return cfg
 
 
 @pytest.mark.parametrize("name", ["ngp-occ", "ngp-uniform", "nerf"])
-def test_each_preset_trains_a_few_steps(tiny_scene, tmp_path, name):
-    cfg = small(preset(name), tiny_scene, 4)
-    if name == "nerf":
-        cfg.train.target_samples_per_step = 1 << 11
-        cfg.train.initial_rays = 8
-        cfg.train.min_rays = 8
+def test_each_preset_trains_a_few_steps(tiny_scene, tmp_path, name, small_config):
+    nerf = {"train.target_samples_per_step": 1 << 11, "train.initial_rays": 8, "train.min_rays": 8}
+    cfg = small_config(name, tiny_scene, 4, **(nerf if name == "nerf" else {}))
     summary = train(cfg, tmp_path / name, quiet=True)
     assert summary["steps"] == 4
     ckpts = list_checkpoints(tmp_path / name)
@@ -43,8 +28,8 @@ def test_each_preset_trains_a_few_steps(tiny_scene, tmp_path, name):
     assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / name).iterdir())
 
 
-def test_short_run_beats_psnr_floor_and_evaluates(tiny_scene, tmp_path):
-    cfg = small(preset("ngp-occ"), tiny_scene, 300)
+def test_short_run_beats_psnr_floor_and_evaluates(tiny_scene, tmp_path, small_config):
+    cfg = small_config("ngp-occ", tiny_scene, 300)
     cfg.train.checkpoint_every = 100
     summary = train(cfg, tmp_path / "run", quiet=True)
     # The background alone scores about 7.5 dB on this scene.
@@ -81,8 +66,8 @@ def test_short_run_beats_psnr_floor_and_evaluates(tiny_scene, tmp_path):
     assert mp4.stat().st_size > 1000
 
 
-def test_max_time_stops_and_saves(tiny_scene, tmp_path):
-    cfg = small(preset("ngp-uniform"), tiny_scene, 10 ** 9)
+def test_max_time_stops_and_saves(tiny_scene, tmp_path, small_config):
+    cfg = small_config("ngp-uniform", tiny_scene, 10 ** 9)
     cfg.train.max_time = 3.0
     summary = train(cfg, tmp_path / "run", quiet=True)
     assert 0 < summary["steps"] < 10 ** 9

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from ppo_nerf.cli import main
-from ppo_nerf.metrics import psnr
+from ppo_nerf.eval.metrics import psnr
+from ppo_nerf.eval.render import single_camera
+from ppo_nerf.eval.render import render_view
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.render_video import single_camera
-from ppo_nerf.views import render_view
 from ppo_nerf.web.bundle import BundleError, load_bundle, read_manifest
 from ppo_nerf.web.export import ALIGN, export_run, pack_bits
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_nerf.metrics import psnr
-from ppo_nerf.render_video import single_camera
-from ppo_nerf.views import render_view
+from ppo_nerf.eval.metrics import psnr
+from ppo_nerf.eval.render import single_camera
+from ppo_nerf.eval.render import render_view
 from ppo_nerf.web.bundle import load_bundle, read_manifest
 from ppo_nerf.web.export import export_run
 from ppo_nerf.web.headless import browser_unavailable_reason, camera_hash, launch_another, open_browser, open_viewer
@@ -145,7 +145,7 @@ def test_no_webgl2_message(server, browser):
 
 def test_live_bundle_reloads_when_reexported(tiny_ppo_run, browser, tmp_path):
     from ppo_nerf.pipeline import load_run
-    from ppo_nerf.scene_info import read_scene_info
+    from ppo_nerf.eval.scene_info import read_scene_info
     from ppo_nerf.web.export import export_model
 
     cfg, model, step, _ = load_run(tiny_ppo_run, torch.device("cpu"))

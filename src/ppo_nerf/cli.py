@@ -61,7 +61,7 @@ def build_train_config(args):
 
 
 def cmd_train(args) -> int:
-    from ppo_nerf.training import train
+    from ppo_nerf.engine.trainer import train
 
     cfg = build_train_config(args)
     out = Path(args.output)
@@ -102,7 +102,7 @@ def cmd_view(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from ppo_nerf.evaluation import evaluate
+    from ppo_nerf.eval.evaluate import evaluate
 
     evaluate(Path(args.run), Path(args.output), data=args.data, split=args.split, device=args.device,
              max_views=args.max_views, save_images=not args.no_images, lpips_net=args.lpips_net)
@@ -110,7 +110,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from ppo_nerf.render_video import render
+    from ppo_nerf.eval.render import render
 
     render(Path(args.run), Path(args.output), device=args.device, c2w=args.c2w, width=args.width,
            height=args.height, fov_x=args.fovx, n_frames=args.frames, fps=args.fps)
@@ -118,7 +118,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from ppo_nerf.bench import bench
+    from ppo_nerf.bench.run import bench
 
     results = bench(args.data, args.presets, args.output, downscale=args.downscale, max_time=args.max_time,
                     max_steps=args.max_steps, eval_views=args.eval_views, device=args.device, seed=args.seed,
@@ -135,9 +135,9 @@ def cmd_bench(args) -> int:
 def cmd_demo(args) -> int:
     from ppo_nerf.configs import preset
     from ppo_nerf.data.scene_generator import make_scene
-    from ppo_nerf.evaluation import evaluate
-    from ppo_nerf.render_video import render
-    from ppo_nerf.training import train
+    from ppo_nerf.engine.trainer import train
+    from ppo_nerf.eval.evaluate import evaluate
+    from ppo_nerf.eval.render import render
 
     root = Path(args.output)
     scene = root / "scene"

@@ -11,6 +11,7 @@ import torch
 
 from ppo_nerf.configs import RunConfig, config_from_dict, config_to_dict
 from ppo_nerf.errors import CheckpointError, PPONeRFError
+from ppo_nerf.files import atomic_write, write_json
 from ppo_nerf.fields.nerf import NeRFField
 from ppo_nerf.fields.ngp import NGPField
 from ppo_nerf.models import Model, NGPModel, VanillaNeRFModel
@@ -18,6 +19,7 @@ from ppo_nerf.samplers.hierarchical import HierarchicalSampler
 from ppo_nerf.samplers.occupancy import OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
 from ppo_nerf.samplers.uniform import UniformSampler
+
 
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
@@ -59,9 +61,7 @@ def save_checkpoint(run_dir: Path, model: Model, step: int, aabb: torch.Tensor, 
     path = checkpoint_path(run_dir, step)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {"step": step, "aabb": aabb.cpu(), "model": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
+    atomic_write(path, lambda f: torch.save(state, f))
     for old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
     return path
@@ -76,7 +76,7 @@ def list_checkpoints(run_dir: Path) -> list[Path]:
 
 def save_config(run_dir: Path, cfg: RunConfig) -> None:
     Path(run_dir).mkdir(parents=True, exist_ok=True)
-    (Path(run_dir) / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    write_json(Path(run_dir) / "config.json", config_to_dict(cfg))
 
 
 def load_config(run_dir: Path) -> RunConfig:

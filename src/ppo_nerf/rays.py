@@ -22,6 +22,15 @@ class RayBundle:
     def __getitem__(self, index) -> "RayBundle":
         return RayBundle(self.origins[index], self.directions[index], self.near[index], self.far[index])
 
+    def midpoints(self, t_starts: torch.Tensor, t_ends: torch.Tensor) -> torch.Tensor:
+        """World points at the middle of dense intervals: t_starts, t_ends (R, K) -> (R, K, 3)."""
+        return points_along(self.origins[:, None, :], self.directions[:, None, :], 0.5 * (t_starts + t_ends))
+
+
+def points_along(origins: torch.Tensor, directions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """origins + t * directions: origins, directions (..., 3), t (...) -> (..., 3)."""
+    return origins + directions * t[..., None]
+
 
 @dataclass
 class RaySamples:
@@ -42,7 +51,7 @@ class RaySamples:
     def positions(self, rays: RayBundle) -> torch.Tensor:
         """Interval midpoints in world space, (S, 3)."""
         t_mid = 0.5 * (self.t_starts + self.t_ends)
-        return rays.origins[self.ray_indices] + rays.directions[self.ray_indices] * t_mid[:, None]
+        return points_along(rays.origins[self.ray_indices], rays.directions[self.ray_indices], t_mid)
 
     def select(self, keep: torch.Tensor) -> "RaySamples":
         """The subset given by a boolean mask (S,), packing order kept."""

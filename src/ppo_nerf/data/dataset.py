@@ -21,7 +21,7 @@ import torch
 
 from ppo_nerf.data.blender import ParsedSplit, parse_blender
 from ppo_nerf.data.cameras import Cameras, focal_from_fov
-from ppo_nerf.data.images import downscale_area, read_image
+from ppo_nerf.data.images import composite, downscale_area, read_image
 from ppo_nerf.data.instant_ngp import parse_instant_ngp
 from ppo_nerf.errors import DatasetError
 
@@ -40,8 +40,7 @@ class SceneDataset:
     def rgb(self, background: torch.Tensor) -> torch.Tensor:
         """Images composited on ``background`` (3,): rgb * a + bg * (1 - a) -> (N, H, W, 3)."""
         bg = torch.as_tensor(background, dtype=self.images.dtype, device=self.images.device).reshape(3)
-        alpha = self.images[..., 3:4]
-        return self.images[..., :3] * alpha + bg * (1.0 - alpha)
+        return composite(self.images, bg)
 
     def __len__(self) -> int:
         return int(self.images.shape[0])

@@ -1,4 +1,4 @@
-"""Image reading, conversion to float RGBA and area downscaling.
+"""Image reading, conversion to float RGBA and back to 8 bits, compositing, area downscaling.
 
 Every image becomes a float32 ``(H, W, 4)`` RGBA array in [0, 1] with *straight*
 (not premultiplied) alpha; images without alpha get alpha = 1.
@@ -173,6 +173,20 @@ def _read_png16(path: Path) -> np.ndarray:
         prev = line
     img = out.view(">u2").reshape(h, w, ch).astype(np.uint16)
     return img[..., 0] if ch == 1 else img
+
+
+def composite(rgba, background):
+    """Straight-alpha RGBA (..., 4) over a background (3,) or (..., 3): rgb * a + bg * (1 - a) -> (..., 3).
+
+    Works on torch tensors and numpy arrays alike; the one place the project composites."""
+    alpha = rgba[..., 3:4]
+    return rgba[..., :3] * alpha + background * (1.0 - alpha)
+
+
+def to_uint8(image) -> np.ndarray:
+    """Floats in [0, 1] (a torch tensor or a numpy array, any shape) -> uint8, clamped and rounded."""
+    a = image.detach().cpu().numpy() if hasattr(image, "detach") else np.asarray(image)
+    return (np.clip(a, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
 
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> None:

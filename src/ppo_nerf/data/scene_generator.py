@@ -180,8 +180,8 @@ def _shade(o, d):
     return rgba, depth
 
 
-def render_view(c2w: torch.Tensor, resolution: int, fov_x: float = CAMERA_ANGLE_X) -> tuple[np.ndarray, np.ndarray]:
-    """Renders one view: RGBA float32 (H, W, 4) straight alpha and depth float32 (H, W), 0 = miss."""
+def ray_trace_view(c2w: torch.Tensor, resolution: int, fov_x: float = CAMERA_ANGLE_X) -> tuple[np.ndarray, np.ndarray]:
+    """Ray-traces one view of the procedural scene (the ground truth, not a NeRF render): RGBA float32 (H, W, 4) straight alpha and depth float32 (H, W), 0 = miss."""
     s = SUPERSAMPLE
     res = resolution * s
     f = focal_from_fov(res, fov_x)
@@ -234,7 +234,7 @@ def make_scene(
         (out / split).mkdir(exist_ok=True)
         frames = []
         for i, c2w in enumerate(_camera_poses(n, rng)):
-            rgba, depth = render_view(c2w, resolution)
+            rgba, depth = ray_trace_view(c2w, resolution)
             write_png(out / split / f"r_{i}.png", np.round(rgba * 255).astype(np.uint8))
             d16 = np.clip(np.round(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16)
             write_png(out / split / f"r_{i}_depth.png", d16)

@@ -27,7 +27,7 @@ import logging
 import os
 import shutil
 import threading
-from typing import Any, Iterable
+from typing import Any
 
 import torch
 
@@ -237,19 +237,3 @@ def fast_encode(x: torch.Tensor, table: torch.Tensor, lt: LayoutTensors, backend
     if backend == "cpp" and (_EXT is None or x.device.type != "cpu" or table.device.type != "cpu"):
         backend = "torch"
     return HashGridFunction.apply(x, table, lt, backend)
-
-
-def make_optimizer(param_groups: Iterable[Any], lr: float = 1e-2, betas=(0.9, 0.99), **kwargs) -> torch.optim.Adam:
-    """Adam as the trainer builds it, with the fastest step measured on CPU and CUDA.
-
-    ``fused=True`` (one multi-threaded kernel over each tensor) is used where torch supports
-    it for every parameter's device and dtype; otherwise the default (foreach) step.
-    See docs/hash_grid.md for the timings.
-    """
-    groups = list(param_groups)
-    params = [p for g in groups for p in (g["params"] if isinstance(g, dict) else [g])]
-    fused_ok = all(p.dtype in (torch.float32, torch.float64, torch.float16, torch.bfloat16) for p in params)
-    fused_ok = fused_ok and all(p.device.type in ("cpu", "cuda") for p in params)
-    if "fused" not in kwargs and "foreach" not in kwargs and fused_ok:
-        kwargs["fused"] = True
-    return torch.optim.Adam(groups, lr=lr, betas=betas, **kwargs)

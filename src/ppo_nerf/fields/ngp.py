@@ -11,6 +11,7 @@ from torch import nn
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding
 from ppo_nerf.encodings.spherical_harmonics import sh_encode
 from ppo_nerf.fields.activations import trunc_exp
+from ppo_nerf.mlp import mlp
 
 
 @dataclass
@@ -27,17 +28,11 @@ class NGPFieldConfig:
     """Added to the density pre-activation before exp, so a fresh field starts nearly empty."""
 
 
-def mlp(in_dim: int, hidden: int, n_hidden: int, out_dim: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    d = in_dim
-    for _ in range(n_hidden):
-        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]
-        d = hidden
-    layers.append(nn.Linear(d, out_dim))
-    return nn.Sequential(*layers)
-
-
 class NGPField(nn.Module):
+    """Instant-NGP's field (Mueller et al. 2022): the multi-resolution hash encoding of a point in
+    the scene box, a one-hidden-layer MLP to density (truncated exp) and 15 geometry features, and
+    a two-hidden-layer MLP from those and the view direction's spherical harmonics to colour."""
+
     def __init__(self, cfg: NGPFieldConfig, aabb: torch.Tensor):
         super().__init__()
         self.cfg = cfg

@@ -13,8 +13,7 @@ from typing import Optional
 import torch
 
 from ppo_nerf.rays import RayBundle, RaySamples
-from ppo_nerf.rendering import render_weights
-from ppo_nerf.samplers.base import DensityFn, Sampler
+from ppo_nerf.samplers.base import DensityFn, Sampler, terminate_early
 from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
 
 
@@ -40,6 +39,14 @@ class OccupancyGridConfig:
 
 
 class OccupancyGridSampler(Sampler):
+    """Instant-NGP's sampler: 192 uniform intervals per ray, minus those in empty grid cells, minus
+    those behind an opaque surface (early termination).
+
+    The grid is a 128^3 EMA of opacity over the scene box, refreshed from the field's density every
+    16 training steps (``update``); the PPO sampler keeps one too, for its gate, state and
+    exploration rays.
+    """
+
     def __init__(self, cfg: OccupancyGridConfig, aabb: torch.Tensor):
         super().__init__()
         self.cfg = cfg
@@ -67,15 +74,9 @@ class OccupancyGridSampler(Sampler):
     @torch.no_grad()
     def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
         starts, ends = uniform_bins(rays, self.cfg.n_bins, self.training)
-        t_mid = 0.5 * (starts + ends)  # (R, K)
-        pts = rays.origins[:, None, :] + rays.directions[:, None, :] * t_mid[..., None]  # (R, K, 3)
+        pts = rays.midpoints(starts, ends)  # (R, K, 3)
         keep = self.occupied(pts.reshape(-1, 3)).view_as(starts)
-        samples = pack_dense(starts, ends, keep)
-        if density_fn is not None and self.cfg.early_termination > 0 and len(samples) > 0:
-            sigmas = density_fn(samples.positions(rays))
-            _, trans, _ = render_weights(samples, sigmas)
-            samples = samples.select(trans >= self.cfg.early_termination)
-        return samples
+        return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.cfg.early_termination)
 
     def _cell_centres_jittered(self, idx: torch.Tensor) -> torch.Tensor:
         r = self.cfg.resolution

@@ -23,19 +23,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import torch
 from torch import nn
 
 from ppo_nerf.encodings.frequency import frequency_encode
-from ppo_nerf.rays import RayBundle, RaySamples
-from ppo_nerf.rendering import render_weights
+from ppo_nerf.mlp import mlp
+from ppo_nerf.rays import RayBundle, RaySamples, points_along
 from ppo_nerf.rl.bernoulli import bernoulli_log_prob, bernoulli_sample
 from ppo_nerf.rl.counterfactual import flip_rewards
 from ppo_nerf.rl.ppo import PPOConfig, Rollout, ppo_update
 from ppo_nerf.rl.rewards import REWARDS
-from ppo_nerf.samplers.base import DensityFn, Sampler
+from ppo_nerf.samplers.base import DensityFn, Sampler, terminate_early
 from ppo_nerf.samplers.occupancy import OccupancyGridConfig, OccupancyGridSampler
 from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
 
@@ -82,11 +82,12 @@ class PPOSamplerConfig:
     lr: float = 1e-3
     """Adam learning rate of the actor and critic."""
     explore_start: float = 1.0
-    """Fraction of training rays sampled policy-independently at the start..."""
+    """Fraction of training rays sampled policy-independently (exploration rays) at the start of training."""
     explore_end: float = 0.25
-    """...decaying linearly to this fraction..."""
+    """Fraction of exploration rays once the decay is over; it stays there to the end."""
     explore_decay: float = 0.3
-    """...over this fraction of the training budget (steps or time)."""
+    """Share of the training budget (steps or time) over which the exploration fraction falls
+    linearly from ``explore_start`` to ``explore_end`` (0: ``explore_end`` from the start)."""
     explore_sampler: str = "occupancy"
     """Policy-independent sampler of the exploration rays: "occupancy" or "uniform"."""
     field_mask: str = "greedy"
@@ -101,23 +102,52 @@ class PPOSamplerConfig:
     """The grid used for gating, the extended state and exploration rays."""
 
 
-def _mlp(in_dim: int, hidden: int, layers: int, out_dim: int, out_gain: float) -> nn.Sequential:
-    mods: list[nn.Module] = []
-    d = in_dim
-    for _ in range(layers):
-        lin = nn.Linear(d, hidden)
-        nn.init.orthogonal_(lin.weight, math.sqrt(2))
-        nn.init.zeros_(lin.bias)
-        mods += [lin, nn.ReLU(inplace=True)]
-        d = hidden
-    head = nn.Linear(d, out_dim)
-    nn.init.orthogonal_(head.weight, out_gain)  # CleanRL: small actor head, so the start is near the bias
-    nn.init.zeros_(head.bias)
-    mods.append(head)
-    return nn.Sequential(*mods)
+class RayBins(NamedTuple):
+    """The 192 candidate intervals of each ray and what the grid says of them, all (R, K)."""
+
+    starts: torch.Tensor
+    """Interval start distances."""
+    ends: torch.Tensor
+    """Interval end distances."""
+    valid: torch.Tensor
+    """Bool: the interval has positive length (inside the scene box)."""
+    occupied: torch.Tensor
+    """Bool: valid and its midpoint in an occupied grid cell (``valid`` where no grid is kept)."""
+    grid_alpha: torch.Tensor
+    """The grid's EMA opacity at the midpoint (zeros where no grid is kept)."""
+
+
+@dataclass
+class PPORollout:
+    """What ``sample`` keeps of a training batch for the PPO update after the field's step: the first
+    ``rollout_rays`` rays, their states and the action drawn for them."""
+
+    rays: RayBundle
+    """The rollout rays (M of them)."""
+    states: torch.Tensor
+    """(M, D) policy inputs."""
+    bits: torch.Tensor
+    """(M, K) bool, the sampled action."""
+    starts: torch.Tensor
+    """(M, K) interval starts."""
+    ends: torch.Tensor
+    """(M, K) interval ends."""
+    allowed: torch.Tensor
+    """(M, K) bool, the intervals whose bit is a decision (valid, and occupied where the grid gates)."""
+    log_prob: torch.Tensor
+    """(M, K) per-bit log-probabilities of ``bits`` when drawn."""
+    policy_spr: float
+    """Mean sampled intervals per ray of the stochastic action, over the whole batch."""
+    greedy_spr: float
+    """Mean sampled intervals per ray of the greedy mask, over the whole batch."""
 
 
 class PPOSampler(Sampler):
+    """The PPO agent as a sampler: a policy (actor) that reads a ray's state and outputs one
+    Bernoulli probability per interval, a critic for its value, their own Adam, and the occupancy
+    grid it reads (module docstring: the training loop; docs/ppo.md: the study behind the defaults).
+    """
+
     def __init__(self, cfg: PPOSamplerConfig, aabb: torch.Tensor):
         super().__init__()
         if cfg.reward not in REWARDS:
@@ -133,30 +163,29 @@ class PPOSampler(Sampler):
         self.uses_grid = cfg.occupancy_state != "none" or cfg.occupancy_gate or cfg.explore_sampler == "occupancy"
         self.grid = OccupancyGridSampler(cfg.occupancy, aabb)
         self.state_dim = 3 * (1 + 2 * cfg.pos_freqs) + 3 * (1 + 2 * cfg.dir_freqs) + (cfg.n_bins if cfg.occupancy_state != "none" else 0)
-        self.actor = _mlp(self.state_dim, cfg.hidden_dim, cfg.hidden_layers, cfg.n_bins, 0.01)
+        # CleanRL's initialisation, a small actor head: the start is near the bias (init_rate everywhere).
+        self.actor = mlp(self.state_dim, cfg.hidden_dim, cfg.hidden_layers, cfg.n_bins, out_gain=0.01)
         with torch.no_grad():
             self.actor[-1].bias.fill_(math.log(cfg.init_rate / (1 - cfg.init_rate)))
-        self.critic = _mlp(self.state_dim, 64, 2, 1, 1.0)
+        self.critic = mlp(self.state_dim, 64, 2, 1, out_gain=1.0)
         self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()), lr=cfg.lr,
                                           eps=1e-5)
         self.explore_fraction = cfg.explore_start
-        self._rollout: Optional[dict] = None
+        self._rollout: Optional[PPORollout] = None
 
     # ------------------------------------------------------------------ state and policy
-    def bins(self, rays: RayBundle, jitter: bool) -> tuple[torch.Tensor, ...]:
-        """t_starts, t_ends (R, K); valid (R, K) intervals of positive length; occupied (R, K) grid
-        bits; grid_alpha (R, K) the grid's EMA opacity at each midpoint (zeros without a grid)."""
+    def bins(self, rays: RayBundle, jitter: bool) -> RayBins:
+        """The rays' candidate intervals, with the grid's bits and opacities at their midpoints."""
         starts, ends = uniform_bins(rays, self.cfg.n_bins, jitter)
         valid = ends > starts
         if self.uses_grid:
-            mid = 0.5 * (starts + ends)
-            pts = rays.origins[:, None, :] + rays.directions[:, None, :] * mid[..., None]
+            pts = rays.midpoints(starts, ends)  # (R, K, 3)
             cells = self.grid.cell_index(pts.reshape(-1, 3))
             occupied = self.grid.binary[cells].view_as(starts) & valid
             grid_alpha = torch.where(valid, self.grid.occs[cells].view_as(starts), torch.zeros_like(starts))
         else:
             occupied, grid_alpha = valid, torch.zeros_like(starts)
-        return starts, ends, valid, occupied, grid_alpha
+        return RayBins(starts, ends, valid, occupied, grid_alpha)
 
     def states(self, rays: RayBundle, occupied: torch.Tensor, grid_alpha: torch.Tensor) -> torch.Tensor:
         """Policy input (R, D): Fourier(origin, L=10), Fourier(direction, L=4)[, grid bits or alphas]."""
@@ -188,11 +217,7 @@ class PPOSampler(Sampler):
         allowed = self.decidable(valid, occupied)
         if not self.training:
             keep = (torch.sigmoid(logits) > self.cfg.threshold) & allowed
-            samples = pack_dense(starts, ends, keep)
-            if self.cfg.early_termination > 0 and density_fn is not None and len(samples) > 0:
-                _, trans, _ = render_weights(samples, density_fn(samples.positions(rays)))
-                samples = samples.select(trans >= self.cfg.early_termination)
-            return samples
+            return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.cfg.early_termination)
 
         bits = bernoulli_sample(logits)
         greedy = torch.sigmoid(logits) > self.cfg.threshold
@@ -202,21 +227,14 @@ class PPOSampler(Sampler):
         policy_keep = (greedy if self.cfg.field_mask == "greedy" else bits) & allowed
         keep = torch.where(explore[:, None], explore_keep, policy_keep)
         samples = pack_dense(starts, ends, keep)
-        if (self.cfg.explore_sampler == "occupancy" and self.grid.cfg.early_termination > 0 and density_fn is not None
-                and explore.any() and len(samples) > 0):
+        if self.cfg.explore_sampler == "occupancy":
             # Early termination on the exploration rays, exactly as the occupancy-grid sampler does.
-            sel = explore[samples.ray_indices]
-            sub = samples.select(sel)
-            _, trans, _ = render_weights(sub, density_fn(sub.positions(rays)))
-            drop = torch.zeros(len(samples), dtype=torch.bool, device=sel.device)
-            drop[sel.nonzero(as_tuple=True)[0][trans < self.grid.cfg.early_termination]] = True
-            samples = samples.select(~drop)
+            samples = terminate_early(samples, rays, density_fn, self.grid.cfg.early_termination, among=explore)
         m = min(n, self.cfg.rollout_rays)
-        self._rollout = {"rays": rays[:m], "states": states[:m], "bits": bits[:m], "starts": starts[:m],
-                         "ends": ends[:m], "allowed": allowed[:m],
-                         "log_prob": bernoulli_log_prob(logits[:m], bits[:m]),
-                         "policy_spr": float((bits & allowed).float().sum(1).mean()),
-                         "greedy_spr": float((greedy & allowed).float().sum(1).mean())}
+        self._rollout = PPORollout(rays=rays[:m], states=states[:m], bits=bits[:m], starts=starts[:m], ends=ends[:m],
+                                   allowed=allowed[:m], log_prob=bernoulli_log_prob(logits[:m], bits[:m]),
+                                   policy_spr=float((bits & allowed).float().sum(1).mean()),
+                                   greedy_spr=float((greedy & allowed).float().sum(1).mean()))
         return samples
 
     # ------------------------------------------------------------------ learning
@@ -225,14 +243,14 @@ class PPOSampler(Sampler):
         return lambda mse, s: fn(mse, s, alpha=c.alpha, beta=c.beta, cost=c.cost)
 
     @torch.no_grad()
-    def evaluate_all_bins(self, field: nn.Module, ro: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """Field at every decidable interval of the rollout rays: alphas (R, K), rgbs (R, K, 3)."""
-        rays, allowed = ro["rays"], ro["allowed"]
-        ray_idx, bin_idx = allowed.nonzero(as_tuple=True)
-        t0, t1 = ro["starts"][ray_idx, bin_idx], ro["ends"][ray_idx, bin_idx]
-        x = rays.origins[ray_idx] + rays.directions[ray_idx] * (0.5 * (t0 + t1))[:, None]
-        alphas = torch.zeros_like(ro["starts"])
-        rgbs = torch.zeros(ro["starts"].shape + (3,), device=alphas.device)
+    def evaluate_all_bins(self, field: nn.Module, ro: PPORollout) -> tuple[torch.Tensor, torch.Tensor]:
+        """Field at every decidable interval of the rollout rays: alphas (M, K), rgbs (M, K, 3)."""
+        rays = ro.rays
+        ray_idx, bin_idx = ro.allowed.nonzero(as_tuple=True)
+        t0, t1 = ro.starts[ray_idx, bin_idx], ro.ends[ray_idx, bin_idx]
+        x = points_along(rays.origins[ray_idx], rays.directions[ray_idx], 0.5 * (t0 + t1))
+        alphas = torch.zeros_like(ro.starts)
+        rgbs = torch.zeros(ro.starts.shape + (3,), device=alphas.device)
         if len(ray_idx) > 0:
             sigma, rgb = field(x, rays.directions, ray_indices=ray_idx)
             alphas[ray_idx, bin_idx] = 1.0 - torch.exp(-sigma * (t1 - t0))
@@ -252,25 +270,25 @@ class PPOSampler(Sampler):
         ro, self._rollout = self._rollout, None
         if ro is None or field is None or target is None or step % c.update_every != 0:
             return stats
-        m = ro["states"].shape[0]
+        m = ro.states.shape[0]
         bg = background[:m] if background is not None and background.dim() == 2 else (
             background.expand(m, 3) if background is not None else torch.ones(m, 3, device=target.device))
         alphas, rgbs = self.evaluate_all_bins(field, ro)
-        mask = ro["bits"] & ro["allowed"]
+        mask = ro.bits & ro.allowed
         reward, reward_flip = flip_rewards(alphas, rgbs, mask, bg, target[:m], self.reward_fn(), c.n_bins)
         with torch.no_grad():
-            values = self.value(ro["states"])
+            values = self.value(ro.states)
         if c.advantage == "counterfactual":
             adv = reward[:, None] - reward_flip  # (R, K): how much better the taken bit is than its flip
         else:
             adv = (reward - values)[:, None].expand_as(alphas).contiguous()
-        batch = Rollout(states=ro["states"], bits=ro["bits"], old_log_prob=ro["log_prob"], valid=ro["allowed"],
+        batch = Rollout(states=ro.states, bits=ro.bits, old_log_prob=ro.log_prob, valid=ro.allowed,
                         adv=adv, returns=reward, old_values=values)
         params = list(self.actor.parameters()) + list(self.critic.parameters())
         with torch.enable_grad():
             stats.update(ppo_update(self.logits, self.value, params, self.optimizer, batch, c.ppo))
         stats["ppo/mean_reward"] = float(reward.mean())
-        stats["ppo/samples_per_ray"] = ro["policy_spr"]
-        stats["ppo/greedy_samples_per_ray"] = ro["greedy_spr"]
-        stats["ppo/decidable_per_ray"] = float(ro["allowed"].float().sum(1).mean())
+        stats["ppo/samples_per_ray"] = ro.policy_spr
+        stats["ppo/greedy_samples_per_ray"] = ro.greedy_spr
+        stats["ppo/decidable_per_ray"] = float(ro.allowed.float().sum(1).mean())
         return stats

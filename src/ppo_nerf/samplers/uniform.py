@@ -44,6 +44,9 @@ def pack_dense(t_starts: torch.Tensor, t_ends: torch.Tensor, keep: torch.Tensor)
 
 
 class UniformSampler(Sampler):
+    """Every one of ``n_bins`` equal intervals of the ray's segment inside the scene box: the
+    baseline that needs no state, and the candidates the other samplers choose from."""
+
     def __init__(self, cfg: UniformSamplerConfig):
         super().__init__()
         self.cfg = cfg

@@ -3,7 +3,7 @@
 ``load_bundle(path, mode)`` rebuilds an ``NGPModel`` from manifest.json + weights.bin: the float16
 weights, the uint8 grid opacities and the occupancy bitfield, exactly as the viewer uploads them,
 with the sampler of the requested mode and the bundle's early termination. Rendering that model
-with ``views.render_view`` is what the browser's frame is compared against.
+with ``eval.render.render_view`` is what the browser's frame is compared against.
 """
 
 from __future__ import annotations

@@ -26,11 +26,12 @@ import torch
 from ppo_nerf import __version__
 from ppo_nerf.encodings.hash_grid_reference import PRIMES
 from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.eval.scene_info import read_scene_info
+from ppo_nerf.files import atomic_write_bytes
 from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run
 from ppo_nerf.samplers.occupancy import OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
-from ppo_nerf.scene_info import read_scene_info
 
 FORMAT = "ppo-nerf-web"
 FORMAT_VERSION = 1
@@ -205,12 +206,6 @@ def _check_output(output: Path) -> None:
                            f"bundle over other files (pick an empty or new --output)")
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
 def copy_viewer(output: Path) -> None:
     """The viewer's files, each written atomically and only where it differs (a live bundle is re-exported
     while a page may be loading it)."""
@@ -219,7 +214,7 @@ def copy_viewer(output: Path) -> None:
             data = src.read_bytes()
             dst = output / src.name
             if not dst.is_file() or dst.read_bytes() != data:
-                _write_atomic(dst, data)
+                atomic_write_bytes(dst, data)
 
 
 def export_model(model: NGPModel, info: dict, background, output: Path, step: int, source: dict,
@@ -244,8 +239,8 @@ def export_model(model: NGPModel, info: dict, background, output: Path, step: in
     }
     copy_viewer(output)
     # weights first, manifest last: a page polling the manifest never sees a checksum without its file.
-    _write_atomic(output / "weights.bin", blob)
-    _write_atomic(output / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
+    atomic_write_bytes(output / "weights.bin", blob)
+    atomic_write_bytes(output / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
     total = sum(p.stat().st_size for p in output.iterdir() if p.is_file() and not p.name.startswith("."))
     return ExportSummary(bundle=str(output), total_bytes=total, weights_bytes=len(blob),
                          weights_gzip_bytes=len(gzip.compress(blob, 6)) if not live else -1,

@@ -13,11 +13,15 @@ def reset_peak(device: torch.device) -> None:
         torch.cuda.reset_peak_memory_stats(device)
 
 
+def rss_to_mb(ru_maxrss: int) -> float:
+    """``ru_maxrss`` (of getrusage or wait4) in MiB: bytes on macOS, KiB on Linux."""
+    return ru_maxrss / 2 ** 20 if sys.platform == "darwin" else ru_maxrss / 1024
+
+
 def peak_memory_mb(device: torch.device) -> float:
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2 ** 20
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return rss / 2 ** 20 if sys.platform == "darwin" else rss / 1024  # bytes on macOS, KiB on Linux
+    return rss_to_mb(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
 def synchronize(device: torch.device) -> None:

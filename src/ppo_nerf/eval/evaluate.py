@@ -1,12 +1,11 @@
 """`ppo-nerf eval`: render a split, measure PSNR / SSIM / LPIPS, samples per ray, time and memory.
 
-Writes the eval JSON of DESIGN.md plus, beside it, each rendered image, its error map and its
-samples-per-pixel map.
+Writes the eval JSON (its keys are a contract, docs/architecture.md "Contracts") plus, beside it,
+each rendered image, its error map and its samples-per-pixel map.
 """
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from pathlib import Path
@@ -16,11 +15,13 @@ import numpy as np
 import torch
 
 from ppo_nerf.data.dataset import load_dataset
-from ppo_nerf.data.images import write_png
-from ppo_nerf.memory import peak_memory_mb, reset_peak, synchronize
-from ppo_nerf.metrics import LPIPS, psnr, ssim
+from ppo_nerf.data.images import to_uint8, write_png
+from ppo_nerf.eval.heat_maps import ERROR_VMAX, SAMPLES_VMAX, heat_map
+from ppo_nerf.eval.memory import peak_memory_mb, reset_peak, synchronize
+from ppo_nerf.eval.metrics import LPIPS, psnr, ssim
+from ppo_nerf.eval.render import render_view
+from ppo_nerf.files import write_json
 from ppo_nerf.pipeline import load_run, resolve_device
-from ppo_nerf.views import render_view
 
 
 def _std(values: list) -> Optional[float]:
@@ -33,21 +34,10 @@ def _mean(values: list) -> Optional[float]:
     return float(np.mean(vals)) if vals else None
 
 
-def heat_map(values: np.ndarray, vmax: Optional[float] = None) -> np.ndarray:
-    """A (H, W) array as an RGB heat map (black -> red -> yellow -> white), uint8."""
-    vmax = float(values.max()) if vmax is None else vmax
-    u = np.clip(values / max(vmax, 1e-9), 0.0, 1.0)
-    rgb = np.stack([np.clip(3 * u, 0, 1), np.clip(3 * u - 1, 0, 1), np.clip(3 * u - 2, 0, 1)], -1)
-    return (rgb * 255 + 0.5).astype(np.uint8)
-
-
-def to_uint8(img: torch.Tensor) -> np.ndarray:
-    return (img.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
-
-
 def evaluate(run_dir: Path, output: Path, data: Optional[str] = None, split: str = "test", device: str = "auto",
              max_views: Optional[int] = None, save_images: bool = True, lpips_net: str = "alex",
              quiet: bool = False) -> dict:
+    """Evaluates the run's latest checkpoint on ``split`` and writes the eval JSON to ``output``; returns it."""
     dev = resolve_device(device)
     cfg, model, step, ckpt = load_run(Path(run_dir), dev)
     data_dir = data or cfg.data
@@ -83,8 +73,9 @@ def evaluate(run_dir: Path, output: Path, data: Optional[str] = None, split: str
             name = dataset.names[i]
             write_png(image_dir / f"{name}.png", to_uint8(pred))
             err = (pred - gt).abs().mean(-1).numpy()
-            write_png(image_dir / f"{name}_error.png", heat_map(err, vmax=0.25))
-            write_png(image_dir / f"{name}_samples.png", heat_map(out["samples_per_ray"].float().numpy(), vmax=64.0))
+            write_png(image_dir / f"{name}_error.png", heat_map(err, vmax=ERROR_VMAX))
+            write_png(image_dir / f"{name}_samples.png",
+                      heat_map(out["samples_per_ray"].float().numpy(), vmax=SAMPLES_VMAX))
         if not quiet:
             print(f"  {dataset.names[i]}: PSNR {rec['psnr']:.2f} dB, SSIM {rec['ssim']:.4f}, "
                   f"{rec['samples_per_ray']:.1f} samples/ray, {seconds[-1]:.3f} s")
@@ -104,9 +95,7 @@ def evaluate(run_dir: Path, output: Path, data: Optional[str] = None, split: str
     }
     report = {"method": cfg.method, "checkpoint": str(ckpt), "step": step, "data": str(data_dir), "split": split,
               "device": str(dev), "background": list(cfg.background), "results": results, "per_image": per_image}
-    tmp = output.with_suffix(output.suffix + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    tmp.replace(output)
+    write_json(output, report)
     if not quiet:
         print(f"{cfg.method}: PSNR {results['psnr']:.2f} dB, SSIM {results['ssim']:.4f}, "
               f"LPIPS {results['lpips'] if results['lpips'] is not None else 'n/a'}, "

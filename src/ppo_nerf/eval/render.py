@@ -1,24 +1,45 @@
-"""`ppo-nerf render`: an orbit video (.mp4 via imageio-ffmpeg) or one image from a given camera."""
+"""Rendering a trained run: whole camera views in chunks of rays, one image from a given camera,
+or an orbit video (`ppo-nerf render`, .mp4 through imageio-ffmpeg)."""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
-import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ppo_nerf.data.cameras import Cameras, focal_from_fov, orbit_cameras
-from ppo_nerf.data.images import write_png
+from ppo_nerf.data.cameras import Cameras, camera_rays, focal_from_fov, orbit_cameras
+from ppo_nerf.data.images import to_uint8, write_png
 from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.eval.scene_info import read_scene_info
+from ppo_nerf.models import Model
 from ppo_nerf.pipeline import load_run, resolve_device
-from ppo_nerf.scene_info import read_scene_info
-from ppo_nerf.views import render_view
+from ppo_nerf.rays import make_ray_bundle
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".webm", ".gif"}
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
+
+
+@torch.no_grad()
+def render_view(model: Model, cameras: Cameras, index: int, aabb: torch.Tensor, background: torch.Tensor,
+                chunk: int = 4096) -> dict[str, torch.Tensor]:
+    """One camera's image: rgb (H, W, 3), depth (H, W), opacity (H, W), samples_per_ray (H, W), all on CPU."""
+    device = next(model.parameters()).device
+    origins, directions = camera_rays(cameras, index)
+    origins, directions = origins.to(device), directions.to(device)
+    bg = background.to(device)
+    parts: dict[str, list] = {"rgb": [], "depth": [], "opacity": [], "samples_per_ray": []}
+    for i in range(0, origins.shape[0], chunk):
+        rays = make_ray_bundle(origins[i:i + chunk], directions[i:i + chunk], aabb.to(device))
+        out = model.render_rays(rays, bg)
+        for k in parts:
+            parts[k].append(out[k].float().cpu())
+    h, w = cameras.height, cameras.width
+    return {"rgb": torch.cat(parts["rgb"]).view(h, w, 3).clamp(0, 1), "depth": torch.cat(parts["depth"]).view(h, w),
+            "opacity": torch.cat(parts["opacity"]).view(h, w),
+            "samples_per_ray": torch.cat(parts["samples_per_ray"]).view(h, w)}
 
 
 def parse_c2w(text: str) -> torch.Tensor:
@@ -33,6 +54,7 @@ def parse_c2w(text: str) -> torch.Tensor:
 
 
 def single_camera(c2w: torch.Tensor, width: int, height: int, fov_x: float) -> Cameras:
+    """A pinhole camera at ``c2w`` (4, 4) with square pixels and the principal point at the centre."""
     f = focal_from_fov(width, fov_x)
     one = lambda v: torch.tensor([v], dtype=torch.float32)  # noqa: E731
     return Cameras(c2w=c2w[None], fx=one(f), fy=one(f), cx=one(width / 2), cy=one(height / 2), width=width, height=height)
@@ -41,6 +63,7 @@ def single_camera(c2w: torch.Tensor, width: int, height: int, fov_x: float) -> C
 def render(run_dir: Path, output: Path, device: str = "auto", c2w: Optional[str] = None,
            width: Optional[int] = None, height: Optional[int] = None, fov_x: Optional[float] = None,
            n_frames: int = 60, fps: int = 24, quiet: bool = False) -> Path:
+    """`ppo-nerf render`: an image (.png/.jpg, the first training camera or ``c2w``) or an orbit video."""
     output = Path(output)
     suffix = output.suffix.lower()
     if suffix not in VIDEO_SUFFIXES | IMAGE_SUFFIXES:
@@ -61,7 +84,7 @@ def render(run_dir: Path, output: Path, device: str = "auto", c2w: Optional[str]
         cam_c2w = parse_c2w(c2w) if c2w else torch.tensor(info["first_c2w"], dtype=torch.float32)
         cams = single_camera(cam_c2w, w, h, fov)
         out = render_view(model, cams, 0, aabb, background, chunk=cfg.train.render_chunk)
-        write_png(output, (out["rgb"].numpy() * 255 + 0.5).astype(np.uint8))
+        write_png(output, to_uint8(out["rgb"]))
         if not quiet:
             print(f"rendered {w}x{h} at {float(out['samples_per_ray'].float().mean()):.1f} samples/ray -> {output}")
         return output
@@ -78,7 +101,7 @@ def render(run_dir: Path, output: Path, device: str = "auto", c2w: Optional[str]
     try:
         for i in tqdm(range(n_frames), disable=quiet, desc="render"):
             out = render_view(model, cams, i, aabb, background, chunk=cfg.train.render_chunk)
-            writer.append_data((out["rgb"].numpy() * 255 + 0.5).astype(np.uint8))
+            writer.append_data(to_uint8(out["rgb"]))
     finally:
         writer.close()
     if not quiet:

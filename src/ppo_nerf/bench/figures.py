@@ -1,4 +1,4 @@
-"""The figures of `ppo-nerf bench`, from its results dict (see :mod:`ppo_nerf.bench`).
+"""The figures of `ppo-nerf bench`, from its results dict (see :mod:`ppo_nerf.bench.run`).
 
     fig4_training_time.png      training time per preset (the paper's Figure 4)
     fig5_rendering_time.png     rendering seconds per test image (Figure 5)
@@ -18,10 +18,9 @@ from typing import Optional
 
 import numpy as np
 
-SAMPLES_VMAX = 64.0
-"""The eval's samples-per-pixel PNGs map 0..64 samples to black -> red -> yellow -> white."""
-ERROR_VMAX = 0.25
-"""The eval's error PNGs map a mean absolute error of 0..0.25 the same way."""
+from ppo_nerf.bench.schema import PSNR_LEVELS, memory_kind_text, time_unit
+from ppo_nerf.data.images import composite, to_uint8
+from ppo_nerf.eval.heat_maps import ERROR_VMAX, SAMPLES_VMAX, decode_heat_map
 
 _COLORS = {"nerf": "#7f7f7f", "ngp-uniform": "#1f77b4", "ngp-occ": "#2ca02c", "ppo-nerf": "#d62728",
            "ppo-nerf-paper": "#ff7f0e"}
@@ -29,12 +28,6 @@ _COLORS = {"nerf": "#7f7f7f", "ngp-uniform": "#1f77b4", "ngp-occ": "#2ca02c", "p
 
 def _color(name: str, i: int) -> str:
     return _COLORS.get(name, f"C{i % 10}")
-
-
-def decode_heat_map(rgb: np.ndarray, vmax: float) -> np.ndarray:
-    """Inverse of ``evaluation.heat_map``: its R, G, B ramps sum to 3u, so u = (R + G + B) / 765."""
-    a = np.asarray(rgb)[..., :3].astype(np.float64)
-    return a.sum(-1) / (3 * 255.0) * vmax
 
 
 def _read_png(path: Path) -> Optional[np.ndarray]:
@@ -47,12 +40,7 @@ def _read_png(path: Path) -> Optional[np.ndarray]:
 
 
 def _unit(seconds: list[float]) -> tuple[float, str]:
-    top = max(seconds) if seconds else 0.0
-    if top >= 2 * 3600:
-        return 3600.0, "hours"
-    if top >= 120:
-        return 60.0, "minutes"
-    return 1.0, "seconds"
+    return time_unit(max(seconds) if seconds else 0.0)
 
 
 def _bars(fig_dir: Path, fname: str, title: str, ylabel: str, names: list[str], values: list[Optional[float]],
@@ -108,9 +96,7 @@ def _ground_truth(results: dict, names: list[str], background) -> dict[str, np.n
     out = {}
     for n in names:
         if n in index:
-            img = ds.images[index[n]:index[n] + 1]
-            rgb = img[..., :3] * img[..., 3:] + bg * (1 - img[..., 3:])
-            out[n] = (rgb[0].clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+            out[n] = to_uint8(composite(ds.images[index[n]], bg))
     return out
 
 
@@ -224,8 +210,6 @@ def make_figures(results: dict, fig_dir: str | Path) -> tuple[list[Path], Option
     Raises ImportError where matplotlib is missing."""
     import matplotlib  # noqa: F401  (the ImportError the caller reports)
 
-    from ppo_nerf.bench import PSNR_LEVELS
-
     fig_dir = Path(fig_dir)
     fig_dir.mkdir(parents=True, exist_ok=True)
     recs = results["presets"]
@@ -246,7 +230,7 @@ def make_figures(results: dict, fig_dir: str | Path) -> tuple[list[Path], Option
                       f"ours: {where}. Paper: NeRF {pn.get('render_seconds')} s -> PPO-NeRF {pp.get('render_seconds')} s "
                       f"({pc.get('render')}%)", ".3g"))
     kinds = sorted({r.get("train_peak_memory_kind") for r in recs if r.get("train_peak_memory_kind")})
-    kind_text = ", ".join({"cuda_max_allocated": "CUDA max allocated", "cpu_rss": "peak RSS"}.get(k, k) for k in kinds)
+    kind_text = ", ".join(memory_kind_text(k) for k in kinds)
     made.append(_bars(fig_dir, "fig6_memory.png", "Figure 6: peak memory", f"MiB ({kind_text or '-'})", names,
                       [r.get("train_peak_memory_mb") for r in recs],
                       f"ours: {where}. Paper (VRAM): NeRF {pn.get('vram_mib')} MiB -> PPO-NeRF {pp.get('vram_mib')} MiB "

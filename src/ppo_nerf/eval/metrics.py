@@ -9,10 +9,14 @@ from typing import Optional
 import torch
 
 
+def psnr_from_mse(mse: float) -> float:
+    """PSNR in dB of a mean squared error on [0, 1] values (floored at 1e-12: 120 dB)."""
+    return -10.0 * math.log10(max(mse, 1e-12))
+
+
 def psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
     """Per-image PSNR in dB; pred, target (H, W, 3) in [0, 1]."""
-    mse = float(torch.mean((pred.float() - target.float()) ** 2))
-    return -10.0 * math.log10(max(mse, 1e-12))
+    return psnr_from_mse(float(torch.mean((pred.float() - target.float()) ** 2)))
 
 
 def ssim(pred: torch.Tensor, target: torch.Tensor) -> float:

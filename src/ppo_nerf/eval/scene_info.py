@@ -13,6 +13,7 @@ import torch
 
 from ppo_nerf.data.dataset import SceneDataset
 from ppo_nerf.errors import CheckpointError
+from ppo_nerf.files import write_json
 
 
 def scene_info(data: SceneDataset) -> dict:
@@ -35,7 +36,7 @@ def scene_info(data: SceneDataset) -> dict:
 
 
 def write_scene_info(run_dir: Path, data: SceneDataset) -> None:
-    (Path(run_dir) / "scene.json").write_text(json.dumps(scene_info(data), indent=2) + "\n")
+    write_json(Path(run_dir) / "scene.json", scene_info(data))
 
 
 def read_scene_info(run_dir: Path) -> dict:
