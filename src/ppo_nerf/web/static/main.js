@@ -16,8 +16,25 @@ import { Renderer } from "./renderer.js";
 
 const $ = (id) => document.getElementById(id);
 const canvas = $("view");
-const state = { manifest: null, renderer: null, controls: null, opts: {}, sampler: null, heat: false, scale: 0.5,
-  dirty: true, lastSppUpdate: 0, lastStats: null, gl: null };
+// Every field the page keeps, declared here and nowhere else.
+const state = {
+  manifest: null,       // the manifest of the weights on screen, its `live` flag as the last poll saw it
+  renderer: null,       // the Renderer of the weights on screen (a live update swaps in a new one)
+  controls: null,       // OrbitControls: the camera of the next frame
+  opts: {},             // the URL's options (parseHash), plus `fixed` when the URL pins the camera or size
+  sampler: null,        // the mode the next frame renders with
+  heat: false,          // show the samples-per-pixel heat map instead of the image
+  scale: 0.5,           // render size / canvas size in the free view
+  gl: null,             // the canvas's WebGL2 context, kept for the renderers of later live updates
+  dirty: true,          // something changed since the last frame: the loop renders again
+  lastSppUpdate: 0,     // performance.now() of the last samples-per-pixel read-back (a full read-back is slow)
+  sppPending: false,    // frames were drawn without a read-back: refresh the figure once the camera rests
+  benchmarking: false,  // benchmark() owns the GPU: the loop draws nothing meanwhile
+  liveFailures: 0,      // manifest polls that failed in a row (three: the server, i.e. training, is gone)
+  failedSha: undefined, // SHA-256 of a live export this GPU cannot show, not downloaded again (undefined, not
+                        // null: a manifest without a checksum matches it and is never loaded)
+  ended: false,         // training ended: the stats say so
+};
 
 const api = {
   ready: false, frameMs: null, samplesPerPixel: null, sampler: null, error: null, step: null, width: null, height: null,
@@ -189,7 +206,7 @@ async function pollLive() {
     state.liveFailures = 0;
   } catch (e) {
     // three misses in a row: the server is gone, i.e. training ended
-    state.liveFailures = (state.liveFailures ?? 0) + 1;
+    state.liveFailures += 1;
     if (state.liveFailures >= 3) {
       state.manifest = { ...state.manifest, live: false };
       state.ended = true;
