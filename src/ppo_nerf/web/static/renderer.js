@@ -7,8 +7,11 @@
 // The marching pass writes colour to RGB and the number of field evaluations to alpha of an RGBA8
 // target; a display pass shows it (or its samples-per-pixel heat map) on the canvas.
 
+import { fieldLayout } from "./field.js";
 import { compile, checkCapabilities, framebuffer, texture2D, texture3D, uniformBuffer, ViewerError } from "./gl.js";
-import { DISPLAY_FS, FULLSCREEN_VS, fieldLayout, marchFS, policyBlocks, policyFS, policyLayout } from "./shaders.js";
+import { FULLSCREEN_VS } from "./glsl.js";
+import { policyBlocks, policyFS, policyLayout } from "./policy.js";
+import { DISPLAY_FS, marchFS } from "./shaders.js";
 
 const pow2AtLeast = (n) => 2 ** Math.ceil(Math.log2(Math.max(n, 1)));
 
