@@ -44,25 +44,47 @@ export class Renderer {
     this.modes = manifest.sampler.modes;
     this.programs = {};
     this.targets = null;
-    const grid = manifest.field.grid;
-    const F = grid.n_features_per_level;
     const maxTex = gl.getParameter(gl.MAX_TEXTURE_SIZE);
     this.hashWidth = Math.min(4096, 2 ** Math.floor(Math.log2(maxTex)));
-    const hashHeight = Math.ceil(grid.n_rows / this.hashWidth);
+    const hashHeight = Math.ceil(manifest.field.grid.n_rows / this.hashWidth);
     const fl = fieldLayout(manifest);
+    this.checkSupport(fl, hashHeight);
+    this.uploadHashTable(tensors, hashHeight);
+    this.uploadFieldMlps(tensors, fl);
+    this.uploadGrid(tensors);
+    this.uploadPolicy(tensors, options.policyWeights ?? "auto");
+    this.policyWeights = this.policyUbo ? "uniform" : this.policyTex ? "texture" : null;
+    this.display = compile(gl, FULLSCREEN_VS, DISPLAY_FS, "display");
+    this.vao = gl.createVertexArray();
+  }
+
+  /** Refuses, before anything is uploaded, a bundle this GPU or this viewer cannot show, saying why. */
+  checkSupport(fl, hashHeight) {
+    const gl = this.gl;
     const blockBytes = Math.max(...fl.layers.map((L) => L.out4 * L.in4 * 64), fl.nBias4 * 16);
     checkCapabilities(gl, { textureSize: Math.max(hashHeight, this.hashWidth), uniformBlockBytes: blockBytes,
-      uniformBlocks: fl.layers.length + 1, texture3d: manifest.sampler.occupancy?.resolution });
-    if (manifest.sampler.n_bins > 255) throw new ViewerError("bundles with more than 255 bins per ray are not supported");
+      uniformBlocks: fl.layers.length + 1, texture3d: this.manifest.sampler.occupancy?.resolution });
+    if (this.manifest.sampler.n_bins > 255) throw new ViewerError("bundles with more than 255 bins per ray are not supported");
+  }
 
-    // hash table: one row (F halves) per texel
+  /** Sets this.hashTex. One table row (F halves) per texel, so one fetch reads a corner's features as exported
+   * (float16, no decoding); a power-of-two width lets the shader split the row index with a mask and a shift. */
+  uploadHashTable(tensors, hashHeight) {
+    const gl = this.gl;
+    const grid = this.manifest.field.grid;
+    const F = grid.n_features_per_level;
     const fmt = { 1: [gl.R16F, gl.RED], 2: [gl.RG16F, gl.RG], 4: [gl.RGBA16F, gl.RGBA] }[F];
     if (!fmt) throw new ViewerError(`hash grids with ${F} features per level are not supported`);
-    const table = new Uint16Array(this.hashWidth * hashHeight * F);
+    const table = new Uint16Array(this.hashWidth * hashHeight * F); // the last texture row padded with zeros
     table.set(tensors.raw(grid.table));
     this.hashTex = texture2D(gl, fmt[0], fmt[1], gl.HALF_FLOAT, this.hashWidth, hashHeight, table);
+  }
 
-    // field MLPs: one uniform block per weight matrix, one for every bias
+  /** Sets this.fieldBlocks. Every pixel reads the same weight at the same time, a broadcast from uniform memory;
+   * one std140 block of mat4 tiles per weight matrix keeps a 64-wide layer within WebGL2's guaranteed 16 KiB
+   * (checkSupport checks this GPU's limit), and the biases of every layer share one block. */
+  uploadFieldMlps(tensors, fl) {
+    const gl = this.gl;
     this.fieldBlocks = [];
     const bias = new Float32Array(fl.nBias4 * 4);
     for (const L of fl.layers) {
@@ -70,56 +92,61 @@ export class Renderer {
       bias.set(tensors.float(`${L.name}.bias`), L.biasOffset * 4);
     }
     this.fieldBlocks.push({ name: "Biases", buffer: uniformBuffer(gl, bias) });
+  }
 
-    // occupancy grid: RG8 3D texture, r = occupied bit, g = opacity
-    const occ = manifest.sampler.occupancy;
-    if (occ) {
-      const n = occ.resolution ** 3;
-      const bits = tensors.raw(occ.occupied);
-      const alpha = occ.alpha ? tensors.raw(occ.alpha) : null;
-      const data = new Uint8Array(2 * n);
-      for (let c = 0; c < n; c++) {
-        const b = (bits[c >> 3] >> (c & 7)) & 1;
-        data[2 * c] = b * 255;
-        data[2 * c + 1] = alpha ? alpha[c] : b * 255;
-      }
-      this.gridTex = texture3D(gl, gl.RG8, gl.RG, gl.UNSIGNED_BYTE, occ.resolution, data);
+  /** Sets this.gridTex (where the bundle has a grid). An RG8 3D texture, r = occupied bit, g = opacity (the
+   * bit again where the bundle has no opacities): one texelFetch at a cell's ijk gives both what the
+   * occupancy gather and the policy's state read, where the exported bitfield would need bit arithmetic. */
+  uploadGrid(tensors) {
+    const occ = this.manifest.sampler.occupancy;
+    if (!occ) return;
+    const gl = this.gl;
+    const n = occ.resolution ** 3;
+    const bits = tensors.raw(occ.occupied);
+    const alpha = occ.alpha ? tensors.raw(occ.alpha) : null;
+    const data = new Uint8Array(2 * n);
+    for (let c = 0; c < n; c++) {
+      const b = (bits[c >> 3] >> (c & 7)) & 1;
+      data[2 * c] = b * 255;
+      data[2 * c + 1] = alpha ? alpha[c] : b * 255;
     }
+    this.gridTex = texture3D(gl, gl.RG8, gl.RG, gl.UNSIGNED_BYTE, occ.resolution, data);
+  }
 
-    // policy: mat4 tiles in uniform blocks where they fit, else in an RGBA32F texture (tiles of 4 texels, then biases)
-    if (manifest.sampler.ppo) {
-      const pl = policyLayout(manifest);
-      const weights = pl.layers.map((L) => tensors.float(`${L.name}.weight`));
-      const biases = pl.layers.map((L) => tensors.float(`${L.name}.bias`));
-      const tiled = pl.layers.map((L, li) => tiles(weights[li], L.out, L.in + L.skip, L.skip));
-      const L0 = pl.layers[0];
-      this.policyFirst = { W: weights[0], b: biases[0], out: L0.out, inp: L0.in + L0.skip, nPos: pl.nPos, out4: L0.out4 };
-      const want = options.policyWeights ?? "auto";
-      this.policyUbo = want === "texture" ? null
-        : policyBlocks(manifest, gl.getParameter(gl.MAX_UNIFORM_BLOCK_SIZE), gl.getParameter(gl.MAX_FRAGMENT_UNIFORM_BLOCKS));
-      if (want === "uniform" && !this.policyUbo) throw new ViewerError("the policy does not fit this GPU's uniform blocks");
-      if (this.policyUbo) {
-        const U = this.policyUbo;
-        this.policyBuffers = U.blocks.map((b) => {
-          const in4 = U.layers[b.layer].in4;
-          return uniformBuffer(gl, tiled[b.layer].subarray(b.o0 * in4 * 16, b.o1 * in4 * 16));
-        });
-        this.policyBias = new Float32Array(Math.max(U.nBias4, 1) * 4);
-        U.layers.forEach((L, li) => { if (L.biasVec !== undefined) this.policyBias.set(biases[li], L.biasVec * 4); });
-      } else {
-        this.policyWidth = Math.min(4096, pow2AtLeast(Math.sqrt(pl.texels)));
-        const h = Math.ceil(pl.texels / this.policyWidth);
-        const data = new Float32Array(this.policyWidth * h * 4);
-        pl.layers.forEach((L, li) => {
-          data.set(tiled[li], L.tile * 16);
-          if (li > 0) data.set(biases[li], L.bias * 4);
-        });
-        this.policyTex = texture2D(gl, gl.RGBA32F, gl.RGBA, gl.FLOAT, this.policyWidth, h, data);
-      }
+  /** Sets this.policyFirst, and this.policyUbo + policyBuffers + policyBias or this.policyWidth + policyTex (PPO
+   * bundles only). Mat4 tiles in uniform blocks where the GPU's limits take them (the broadcast again),
+   * else in an RGBA32F texture any WebGL2 GPU can hold (tiles of 4 texels, then the biases). The first
+   * layer's weights stay on the CPU as well: its origin columns are folded into its bias once per frame. */
+  uploadPolicy(tensors, want) {
+    if (!this.manifest.sampler.ppo) return;
+    const gl = this.gl;
+    const pl = policyLayout(this.manifest);
+    const weights = pl.layers.map((L) => tensors.float(`${L.name}.weight`));
+    const biases = pl.layers.map((L) => tensors.float(`${L.name}.bias`));
+    const tiled = pl.layers.map((L, li) => tiles(weights[li], L.out, L.in + L.skip, L.skip));
+    const L0 = pl.layers[0];
+    this.policyFirst = { W: weights[0], b: biases[0], out: L0.out, inp: L0.in + L0.skip, nPos: pl.nPos, out4: L0.out4 };
+    this.policyUbo = want === "texture" ? null
+      : policyBlocks(this.manifest, gl.getParameter(gl.MAX_UNIFORM_BLOCK_SIZE), gl.getParameter(gl.MAX_FRAGMENT_UNIFORM_BLOCKS));
+    if (want === "uniform" && !this.policyUbo) throw new ViewerError("the policy does not fit this GPU's uniform blocks");
+    if (this.policyUbo) {
+      const U = this.policyUbo;
+      this.policyBuffers = U.blocks.map((b) => {
+        const in4 = U.layers[b.layer].in4;
+        return uniformBuffer(gl, tiled[b.layer].subarray(b.o0 * in4 * 16, b.o1 * in4 * 16));
+      });
+      this.policyBias = new Float32Array(Math.max(U.nBias4, 1) * 4);
+      U.layers.forEach((L, li) => { if (L.biasVec !== undefined) this.policyBias.set(biases[li], L.biasVec * 4); });
+    } else {
+      this.policyWidth = Math.min(4096, pow2AtLeast(Math.sqrt(pl.texels)));
+      const h = Math.ceil(pl.texels / this.policyWidth);
+      const data = new Float32Array(this.policyWidth * h * 4);
+      pl.layers.forEach((L, li) => {
+        data.set(tiled[li], L.tile * 16);
+        if (li > 0) data.set(biases[li], L.bias * 4);
+      });
+      this.policyTex = texture2D(gl, gl.RGBA32F, gl.RGBA, gl.FLOAT, this.policyWidth, h, data);
     }
-    this.policyWeights = this.policyUbo ? "uniform" : this.policyTex ? "texture" : null;
-    this.display = compile(gl, FULLSCREEN_VS, DISPLAY_FS, "display");
-    this.vao = gl.createVertexArray();
   }
 
   program(mode) {
