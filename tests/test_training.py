@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from ppo_nerf.configs import PRESETS, RunConfig, config_from_dict, config_to_dict, preset
+from ppo_nerf.configs import PRESETS, RunConfig, config_from_dict, config_to_dict
 from ppo_nerf.engine.trainer import train
 from ppo_nerf.eval.evaluate import evaluate
 from ppo_nerf.eval.render import render

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from ppo_nerf.errors import PPONeRFError
-from ppo_nerf.web.server import BundleServer, resolve_target
+from ppo_nerf.web.paths import resolve_target
+from ppo_nerf.web.server import BundleServer
 
 SECRET = b"TOP-SECRET-7f3a9c21-outside-root"
 HIDDEN = b"HIDDEN-SECRET-2b81e0d4-dotfile"

@@ -11,7 +11,6 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-from ppo_nerf.encodings.hash_grid import HashGridConfig
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.fields.nerf import NeRFFieldConfig
 from ppo_nerf.fields.ngp import NGPFieldConfig
@@ -23,6 +22,8 @@ from ppo_nerf.samplers.uniform import UniformSamplerConfig
 
 @dataclass
 class SamplerConfig:
+    """Which sampler a model uses, and the settings of each kind (only the chosen one's matter)."""
+
     kind: str = "occupancy"
     """Which sampler: "uniform", "occupancy", "hierarchical" (original NeRF) or "ppo"."""
     uniform: UniformSamplerConfig = field(default_factory=UniformSamplerConfig)
@@ -37,6 +38,8 @@ class SamplerConfig:
 
 @dataclass
 class ModelConfig:
+    """The field and the sampler of a model."""
+
     field_type: str = "ngp"
     """Scene representation: "ngp" (hash grid + tiny MLPs) or "nerf" (positional encoding + 8x256 MLP)."""
     ngp: NGPFieldConfig = field(default_factory=NGPFieldConfig)
@@ -51,6 +54,8 @@ class ModelConfig:
 
 @dataclass
 class TrainConfig:
+    """The optimisation: budget, learning rate and its schedule, batch sizing, logging, checkpoints."""
+
     max_steps: int = 20000
     """Stop after this many optimisation steps."""
     max_time: Optional[float] = None
@@ -90,6 +95,8 @@ class TrainConfig:
 
 @dataclass
 class RunConfig:
+    """A whole run, as saved in ``RUN/config.json``: data, seed, device, model and training."""
+
     method: str = "ngp-occ"
     """The preset this run started from."""
     data: str = ""

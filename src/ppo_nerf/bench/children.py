@@ -35,6 +35,8 @@ raise SystemExit(code)
 
 @dataclass
 class ChildResult:
+    """How a child process ended."""
+
     returncode: int
     """The child's exit code."""
     seconds: float

@@ -127,6 +127,15 @@ def frame_name(path: Path) -> str:
     return path.stem if path.suffix in IMAGE_SUFFIXES else path.name
 
 
+def parse_frame(frame: dict, index: int, json_path: Path) -> tuple[Path, str, np.ndarray]:
+    """A frame's image path, its name and its camera-to-world matrix (4, 4); the format's own keys
+    (intrinsics, distortion) are the caller's."""
+    fp = frame_key(frame, "file_path", index, json_path)
+    c2w = parse_matrix(frame, index, json_path)
+    path = resolve_image(json_path.parent, fp)
+    return path, frame_name(path), c2w
+
+
 def parse_blender(folder: Path, split: str) -> ParsedSplit:
     json_path = folder / f"transforms_{split}.json"
     data = read_json(json_path)
@@ -136,11 +145,10 @@ def parse_blender(folder: Path, split: str) -> ParsedSplit:
     frames = get_frames(data, json_path)
     paths, names, mats = [], [], []
     for i, fr in enumerate(frames):
-        fp = frame_key(fr, "file_path", i, json_path)
-        mats.append(parse_matrix(fr, i, json_path))
-        p = resolve_image(json_path.parent, fp)
-        paths.append(p)
-        names.append(frame_name(p))
+        path, name, c2w = parse_frame(fr, i, json_path)
+        paths.append(path)
+        names.append(name)
+        mats.append(c2w)
     n = len(frames)
     none = [None] * n
     return ParsedSplit(

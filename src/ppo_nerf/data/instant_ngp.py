@@ -23,16 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ppo_nerf.data.blender import (
-    ParsedSplit,
-    frame_key,
-    frame_name,
-    get_frames,
-    parse_matrix,
-    parse_number,
-    read_json,
-    resolve_image,
-)
+from ppo_nerf.data.blender import ParsedSplit, get_frames, parse_frame, parse_number, read_json
 from ppo_nerf.errors import DatasetError
 
 SPLITS = ("train", "val", "test", "all")
@@ -73,11 +64,10 @@ def parse_instant_ngp(folder: Path, split: str) -> ParsedSplit:
     paths, names, mats, dists = [], [], [], []
     any_distortion = False
     for i, fr in enumerate(frames):
-        fp = frame_key(fr, "file_path", i, json_path)
-        mats.append(parse_matrix(fr, i, json_path))
-        p = resolve_image(json_path.parent, fp)
-        paths.append(p)
-        names.append(frame_name(p))
+        path, name, c2w = parse_frame(fr, i, json_path)
+        paths.append(path)
+        names.append(name)
+        mats.append(c2w)
         for key, src in (("fl_x", "fl_x"), ("fl_y", "fl_y"), ("angle_x", "camera_angle_x"),
                          ("angle_y", "camera_angle_y"), ("cx", "cx"), ("cy", "cy"), ("w", "w"), ("h", "h")):
             rows[key].append(value(fr, i, src))

@@ -8,6 +8,8 @@ from pathlib import Path
 
 
 class RunLog:
+    """The run's JSONL log and TensorBoard writer, written only through here."""
+
     def __init__(self, run_dir: Path):
         from torch.utils.tensorboard import SummaryWriter  # imported late: it is slow to import
 

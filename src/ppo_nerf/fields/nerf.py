@@ -13,6 +13,8 @@ from ppo_nerf.encodings.frequency import frequency_encode
 
 @dataclass
 class NeRFFieldConfig:
+    """The original NeRF's MLP (Mildenhall et al. 2020): positional encoding, depth, width, skip."""
+
     pos_freqs: int = 10
     """Positional-encoding frequencies L of the position (the paper's L=10)."""
     dir_freqs: int = 4
@@ -27,6 +29,9 @@ class NeRFFieldConfig:
 
 
 class NeRFField(nn.Module):
+    """The original NeRF's field: positional encoding of the point, an 8x256 ReLU trunk with a skip
+    connection, a density head, and a colour head that also reads the encoded view direction."""
+
     def __init__(self, cfg: NeRFFieldConfig, aabb: torch.Tensor):
         super().__init__()
         self.cfg = cfg

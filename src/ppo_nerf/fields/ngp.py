@@ -16,6 +16,8 @@ from ppo_nerf.mlp import mlp
 
 @dataclass
 class NGPFieldConfig:
+    """The Instant-NGP field: its hash encoding and the widths of its two tiny MLPs."""
+
     grid: HashGridConfig = field(default_factory=HashGridConfig)
     """The multi-resolution hash encoding (L, F, T, N_min, N_max)."""
     hidden_dim: int = 64

@@ -24,6 +24,8 @@ from ppo_nerf.rl.bernoulli import bernoulli_entropy, bernoulli_log_prob
 
 @dataclass
 class PPOConfig:
+    """The clipped-surrogate update: clip range, epochs and minibatches, loss weights, KL stop."""
+
     clip: float = 0.2
     """Clip range of the per-bit probability ratio."""
     epochs: int = 4
@@ -47,6 +49,8 @@ class PPOConfig:
 
 @dataclass
 class Rollout:
+    """A batch of one-step episodes (rays) for ``ppo_update``, every tensor on one device."""
+
     states: torch.Tensor  # (R, D) policy inputs
     bits: torch.Tensor  # (R, K) bool, the sampled action
     old_log_prob: torch.Tensor  # (R, K) per-bit log-probabilities when sampled

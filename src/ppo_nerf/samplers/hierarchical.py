@@ -15,6 +15,8 @@ from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
 
 @dataclass
 class HierarchicalSamplerConfig:
+    """Samples per ray of the original NeRF's coarse and fine passes."""
+
     n_coarse: int = 64
     """Stratified samples per ray evaluated by the coarse network."""
     n_fine: int = 128

@@ -19,6 +19,8 @@ from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
 
 @dataclass
 class OccupancyGridConfig:
+    """The occupancy grid (Instant-NGP / nerfacc defaults): resolution, EMA, threshold, refresh, early termination."""
+
     resolution: int = 128
     """Cells per side of the grid over the scene box."""
     n_bins: int = 192

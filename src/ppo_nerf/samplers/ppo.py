@@ -42,6 +42,9 @@ from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
 
 @dataclass
 class PPOSamplerConfig:
+    """The PPO sampling agent: its state, action, networks, reward, advantages, exploration and update
+    (docs/ppo.md says which settings are the paper's and which are this project's)."""
+
     n_bins: int = 192
     """Uniform candidate intervals per ray (the action has one bit each)."""
     pos_freqs: int = 10

@@ -13,6 +13,8 @@ from ppo_nerf.samplers.base import DensityFn, Sampler
 
 @dataclass
 class UniformSamplerConfig:
+    """Uniform sampling: how many intervals per ray, and whether training jitters them."""
+
     n_bins: int = 192
     """Number of equal intervals between the ray's entry into and exit from the scene box."""
     stratified: bool = True

@@ -44,6 +44,8 @@ DEFAULT_EARLY_TERMINATION = 1e-4
 
 @dataclass
 class ExportSummary:
+    """What an export wrote, for the one-line summary the CLI prints."""
+
     bundle: str
     """The bundle folder."""
     total_bytes: int

@@ -13,7 +13,6 @@ import http.client
 import io
 import math
 import os
-import re
 import socket
 import socketserver
 import stat
@@ -24,42 +23,16 @@ import traceback
 from datetime import timezone
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from urllib.parse import quote, unquote_to_bytes, urlsplit
 
 from ppo_nerf.errors import PPONeRFError
+
+from .paths import content_type, resolve_target
+from .sockets import DeadlineReader, linger_close
 
 SERVER_NAME = "ppo-nerf"
 MAX_HEADERS = 64
 MAX_HEADER_BYTES = 16 * 1024
 CHUNK_BYTES = 256 * 1024
-# After an error reply we still swallow this much of whatever the client already sent: closing a
-# socket with unread input makes the kernel send RST, which can destroy our reply in flight.
-LINGER_BYTES = 256 * 1024
-LINGER_S = 0.5
-
-# Explicit table rather than `mimetypes`: the system tables differ between machines, and a browser
-# refuses an ES module unless it is served with a JavaScript MIME type.
-CONTENT_TYPES = {
-    ".html": "text/html; charset=utf-8",
-    ".js": "text/javascript; charset=utf-8",
-    ".mjs": "text/javascript; charset=utf-8",
-    ".css": "text/css; charset=utf-8",
-    ".json": "application/json",
-    ".map": "application/json",
-    ".bin": "application/octet-stream",
-    ".png": "image/png",
-    ".jpg": "image/jpeg",
-    ".jpeg": "image/jpeg",
-    ".webp": "image/webp",
-    ".ico": "image/x-icon",
-    ".svg": "image/svg+xml",
-    ".wasm": "application/wasm",
-    ".glsl": "text/plain; charset=utf-8",
-    ".txt": "text/plain; charset=utf-8",
-}
-DEFAULT_CONTENT_TYPE = "application/octet-stream"
-
-_BAD_PERCENT = re.compile(r"%(?![0-9A-Fa-f]{2})")
 # O_NOFOLLOW: the path was resolved already, so a symlink here means it was swapped in since.
 # O_NONBLOCK: opening a FIFO swapped in at that moment must not hang the thread.
 _OPEN_FLAGS = (os.O_RDONLY | getattr(os, "O_BINARY", 0) | getattr(os, "O_NOFOLLOW", 0)
@@ -67,81 +40,6 @@ _OPEN_FLAGS = (os.O_RDONLY | getattr(os, "O_BINARY", 0) | getattr(os, "O_NOFOLLO
 _BUSY_REPLY = (b"HTTP/1.1 503 Service Unavailable\r\nServer: " + SERVER_NAME.encode()
                + b"\r\nContent-Type: text/plain; charset=utf-8\r\nContent-Length: 24\r\nRetry-After: 1"
                b"\r\nConnection: close\r\n\r\n503 Service Unavailable\n")
-
-
-def content_type(path: str) -> str:
-    """The Content-Type for a file name, by its extension."""
-    return CONTENT_TYPES.get(os.path.splitext(path)[1].lower(), DEFAULT_CONTENT_TYPE)
-
-
-def _inside(root: str, real: str) -> bool:
-    """Whether a fully resolved path lies under root and is not hidden (say via a symlink to .git)."""
-    try:
-        if os.path.commonpath([root, real]) != root:
-            return False
-    except ValueError:  # different drives on Windows
-        return False
-    rel = os.path.relpath(real, root)
-    return rel == "." or not any(part.startswith(".") for part in Path(rel).parts)
-
-
-def resolve_target(root: str, target: str) -> tuple[int, str]:
-    """Map a request target to ``(200, file path)``, ``(301, redirect location)``, ``(400, "")`` or ``(404, "")``.
-
-    ``root`` must already be a realpath. Nothing outside it is ever returned, whatever the encoding.
-    """
-    if target[:7].lower() == "http://" or target[:8].lower() == "https://":
-        try:  # absolute-form (RFC 9112 3.2.2): the host part is irrelevant to a file server
-            target = urlsplit(target).path or "/"
-        except ValueError:
-            return 400, ""
-    path = target.split("#", 1)[0].split("?", 1)[0]
-    if not path.startswith("/") or not path.isascii() or _BAD_PERCENT.search(path):
-        return 400, ""
-    try:
-        # Exactly once: "%252e" becomes the literal name "%2e", never a second-round "."
-        path = unquote_to_bytes(path).decode("utf-8")
-    except UnicodeDecodeError:
-        return 400, ""
-    if "\\" in path or any(ord(c) < 32 or ord(c) == 127 for c in path):
-        return 400, ""
-    parts = [p for p in path.split("/") if p]
-    if any(p.startswith(".") for p in parts):  # "..", "." and hidden files alike
-        return 404, ""
-    # Defence in depth: even with ".." gone, a symlink may lead out, so compare real paths.
-    real = os.path.realpath(os.path.join(root, *parts))
-    if not _inside(root, real):
-        return 404, ""
-    if os.path.isdir(real):
-        if parts and not path.endswith("/"):
-            # Redirect so that relative URLs inside that index.html resolve against the folder.
-            # Built from the checked segments, so it cannot become "//evil.example/".
-            return 301, quote("/" + "/".join(parts) + "/")
-        real = os.path.realpath(os.path.join(real, "index.html"))
-        if not _inside(root, real):
-            return 404, ""
-    if not os.path.isfile(real):
-        return 404, ""
-    return 200, real
-
-
-def _linger_close(sock: socket.socket) -> None:
-    """Half-close, then discard a bounded amount of input so our reply is not lost to a RST."""
-    try:
-        sock.shutdown(socket.SHUT_WR)
-        deadline = time.monotonic() + LINGER_S
-        budget = LINGER_BYTES
-        while budget > 0:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                break
-            sock.settimeout(left)
-            chunk = sock.recv(min(65536, budget))
-            if not chunk:
-                break
-            budget -= len(chunk)
-    except OSError:
-        pass
 
 
 def _printable(text: str) -> str:
@@ -158,29 +56,6 @@ class _Reject(Exception):
         self.headers = headers
 
 
-class _DeadlineReader(io.RawIOBase):
-    """Socket input whose reads share one deadline.
-
-    A plain socket timeout restarts on every byte, so a client trickling one byte every few
-    seconds (slowloris) could hold a thread for hours; the deadline bounds the whole request head.
-    """
-
-    def __init__(self, sock: socket.socket, idle_timeout: float) -> None:
-        self._sock = sock
-        self.idle_timeout = idle_timeout
-        self.deadline = math.inf
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, buffer) -> int:
-        left = self.deadline - time.monotonic()
-        if left <= 0:
-            raise TimeoutError("request head took too long")
-        self._sock.settimeout(min(left, self.idle_timeout))
-        return self._sock.recv_into(buffer)
-
-
 class _Handler(BaseHTTPRequestHandler):
     """GET/HEAD of files under the server's root; everything else is refused early."""
 
@@ -192,7 +67,7 @@ class _Handler(BaseHTTPRequestHandler):
         self.timeout = self.server.client_timeout
         super().setup()
         self.rfile.close()  # drop makefile()'s reference, or the socket outlives close()
-        self._reader = _DeadlineReader(self.connection, self.timeout)
+        self._reader = DeadlineReader(self.connection, self.timeout)
         self.rfile = io.BufferedReader(self._reader)
 
     def version_string(self) -> str:
@@ -220,7 +95,7 @@ class _Handler(BaseHTTPRequestHandler):
                 self.close_connection = True
                 self.connection.settimeout(self.timeout)
                 self._send_status(rej.status, rej.headers)
-                _linger_close(self.connection)
+                linger_close(self.connection)
         except (ConnectionError, TimeoutError):
             self.close_connection = True  # the client went away or stalled; nobody to tell
 
@@ -402,7 +277,7 @@ class _Server(ThreadingHTTPServer):
                 request.sendall(_BUSY_REPLY)
             except OSError:
                 pass
-            _linger_close(request)
+            linger_close(request)
             self.shutdown_request(request)
             return
         with self.active_lock:
