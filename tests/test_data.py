@@ -418,3 +418,18 @@ def test_png16_filters(tmp_path, ftype):
     a = np.random.default_rng(ftype).integers(0, 65536, (6, 5, 4), dtype=np.uint16)
     _png16_filtered(tmp_path / "f.png", a, ftype)
     np.testing.assert_allclose(read_image(tmp_path / "f.png"), a / 65535.0, atol=1e-6)
+
+
+def test_composite_and_to_uint8_on_numpy_and_torch_alike():
+    from ppo_nerf.data.images import composite, to_uint8
+
+    rgba = np.array([[1.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.5]], dtype=np.float32)
+    bg = np.array([0.0, 0.0, 1.0], dtype=np.float32)
+    expected = np.array([[1, 0, 0], [0, 0, 1], [0, 0.5, 0.5]], dtype=np.float32)
+    assert np.allclose(composite(rgba, bg), expected)
+    assert torch.allclose(composite(torch.from_numpy(rgba), torch.from_numpy(bg)), torch.from_numpy(expected))
+    # a per-ray background, as training uses
+    assert torch.allclose(composite(torch.from_numpy(rgba), torch.ones(3, 3)), torch.tensor([[1, 0, 0], [1, 1, 1], [.5, 1, .5]]))
+    values = np.array([-0.5, 0.0, 0.5 / 255, 0.499, 1.0, 2.0], dtype=np.float32)
+    assert to_uint8(values).tolist() == [0, 0, 1, 127, 255, 255]
+    assert to_uint8(torch.from_numpy(values)).tolist() == to_uint8(values).tolist()

@@ -11,7 +11,7 @@ from ppo_nerf.eval.evaluate import evaluate
 from ppo_nerf.fields.ngp import NGPField, NGPFieldConfig
 from ppo_nerf.models import NGPModel
 from ppo_nerf.rays import make_ray_bundle
-from ppo_nerf.samplers.ppo import PPOSampler, PPOSamplerConfig
+from ppo_nerf.samplers.ppo import PPORollout, PPOSampler, PPOSamplerConfig, RayBins
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
 
 AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
@@ -65,6 +65,12 @@ def test_training_mode_samples_and_updates():
     bg = torch.rand(len(rays), 3)
     out = model.render_rays(rays, bg)
     assert out["samples_per_ray"].sum() > 0
+    ro = sampler._rollout
+    assert isinstance(ro, PPORollout) and len(ro.rays) == 32
+    assert ro.bits.shape == ro.allowed.shape == ro.log_prob.shape == ro.starts.shape == (32, 192)
+    assert ro.states.shape == (32, sampler.state_dim)
+    bins = sampler.bins(rays, jitter=False)
+    assert isinstance(bins, RayBins) and bins.occupied.shape == bins.grid_alpha.shape == (len(rays), 192)
     before = [p.clone() for p in sampler.actor.parameters()]
     stats = model.update(2, rays=rays, out=out, target=torch.rand(len(rays), 3), background=bg, progress=0.5)
     for key in ("ppo/policy_loss", "ppo/value_loss", "ppo/entropy", "ppo/approx_kl", "ppo/clipfrac",

@@ -134,3 +134,18 @@ def test_downscaled_and_subset():
     assert (half.width, half.height) == (5, 3)
     assert float(half.fx[0]) == 2.5 and float(half.cx[0]) == 2.5
     assert len(cams[0]) == 1
+
+
+def test_midpoints_are_the_packed_sample_positions():
+    from ppo_nerf.rays import make_ray_bundle, points_along
+    from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+
+    g = torch.Generator().manual_seed(0)
+    o = torch.randn(8, 3, generator=g) * 3
+    d = torch.nn.functional.normalize(-o + 0.1 * torch.randn(8, 3, generator=g), dim=-1)
+    rays = make_ray_bundle(o, d, torch.tensor([[-1.5] * 3, [1.5] * 3]))
+    starts, ends = uniform_bins(rays, 16, False)
+    dense = rays.midpoints(starts, ends)  # (R, K, 3)
+    packed = pack_dense(starts, ends, torch.ones_like(starts, dtype=torch.bool))
+    assert torch.equal(packed.positions(rays), dense[packed.ray_indices, packed.extras["bin_index"]])
+    assert torch.equal(points_along(o, d, torch.full((8,), 2.0)), o + 2.0 * d)

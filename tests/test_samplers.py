@@ -87,3 +87,43 @@ def test_hierarchical_fine_samples_are_sorted_intervals():
     for i in range(len(r)):
         ts = fine.t_starts[fine.ray_indices == i]
         assert (ts[1:] >= ts[:-1]).all()
+
+
+def _sphere(x):
+    return torch.where(x.norm(dim=-1) < 0.7, torch.full_like(x[:, 0], 50.0), torch.zeros_like(x[:, 0]))
+
+
+def test_early_termination_drops_exactly_the_samples_behind_low_transmittance():
+    from ppo_nerf.rendering import render_dense_reference
+    from ppo_nerf.samplers.base import terminate_early
+    from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+
+    r = rays(32)
+    starts, ends = uniform_bins(r, 192, False)
+    samples = pack_dense(starts, ends, torch.ones_like(starts, dtype=torch.bool))
+    kept = terminate_early(samples, r, _sphere, 1e-2)
+    # the dense reference's transmittance in front of each interval: T_i = prod_{j<i} (1 - alpha_j)
+    sig = _sphere(r.midpoints(starts, ends).reshape(-1, 3)).view_as(starts)
+    ref = render_dense_reference(starts, ends, sig, torch.zeros(*starts.shape, 3), torch.ones_like(starts, dtype=torch.bool),
+                                 torch.ones(3))
+    alpha = 1 - torch.exp(-sig * (ends - starts))
+    trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha[:, :-1]], 1), 1)
+    assert torch.allclose(ref["weights"], trans * alpha, atol=1e-6)
+    expected = (trans >= 1e-2).sum(1)
+    assert torch.equal(torch.bincount(kept.ray_indices, minlength=len(r)), expected)
+    assert expected.min() < 192  # some rays do stop
+
+
+def test_early_termination_among_some_rays_leaves_the_others_whole():
+    from ppo_nerf.samplers.base import terminate_early
+    from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+
+    r = rays(32)
+    starts, ends = uniform_bins(r, 192, False)
+    samples = pack_dense(starts, ends, torch.ones_like(starts, dtype=torch.bool))
+    among = torch.arange(len(r)) % 2 == 0
+    everywhere = torch.bincount(terminate_early(samples, r, _sphere, 1e-2).ray_indices, minlength=len(r))
+    some = torch.bincount(terminate_early(samples, r, _sphere, 1e-2, among=among).ray_indices, minlength=len(r))
+    assert torch.equal(some[among], everywhere[among])
+    assert (some[~among] == 192).all()
+    assert terminate_early(samples, r, _sphere, 0.0) is samples and terminate_early(samples, r, None, 1e-2) is samples
