@@ -11,9 +11,9 @@ import torch
 
 from ppo_nerf.configs import RunConfig, config_from_dict, config_to_dict
 from ppo_nerf.errors import CheckpointError, PPONeRFError
-from ppo_nerf.files import atomic_write, write_json
 from ppo_nerf.fields.nerf import NeRFField
 from ppo_nerf.fields.ngp import NGPField
+from ppo_nerf.files import atomic_write, write_json
 from ppo_nerf.models import Model, NGPModel, VanillaNeRFModel
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
 from ppo_nerf.samplers.occupancy import OccupancyGridSampler
