@@ -1,6 +1,7 @@
 """The web bundle server: right bytes and types, nothing outside the root, bounded by every client."""
 
 import os
+import select
 import socket
 import struct
 import threading
@@ -12,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.web.hosts import HostPolicy, parse_authority
 from ppo_nerf.web.paths import resolve_target
 from ppo_nerf.web.server import BundleServer
 
@@ -83,8 +85,20 @@ def body_of(response: bytes) -> bytes:
     return response.split(b"\r\n\r\n", 1)[1]
 
 
-def get(port: int, target: str, method: str = "GET", extra: str = "") -> bytes:
-    return raw(port, f"{method} {target} HTTP/1.1\r\nHost: x\r\n{extra}Connection: close\r\n\r\n".encode())
+def get(port: int, target: str, method: str = "GET", extra: str = "", host: str | None = None) -> bytes:
+    """One request on its own connection; Host is ``127.0.0.1:port`` unless ``host`` says otherwise."""
+    host = f"127.0.0.1:{port}" if host is None else host
+    return raw(port, f"{method} {target} HTTP/1.1\r\nHost: {host}\r\n{extra}Connection: close\r\n\r\n".encode())
+
+
+def one_response(s: socket.socket) -> bytes:
+    """Exactly one response (head and Content-Length bytes) from a keep-alive connection."""
+    data = b""
+    while b"\r\n\r\n" not in data or len(body_of(data)) < int(header(data, "Content-Length")):
+        chunk = s.recv(65536)
+        assert chunk, data
+        data += chunk
+    return data
 
 
 def fetch(url: str) -> tuple[int, dict, bytes]:
@@ -165,7 +179,8 @@ def test_not_modified(server):
 
 def test_keep_alive_serves_several_requests(server):
     with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
-        s.sendall(b"GET /app.js HTTP/1.1\r\nHost: x\r\n\r\nGET /manifest.json HTTP/1.1\r\nHost: x\r\n\r\n")
+        s.sendall(b"GET /app.js HTTP/1.1\r\nHost: localhost\r\n\r\n"
+                  b"GET /manifest.json HTTP/1.1\r\nHost: localhost\r\n\r\n")
         data = b""
         while data.count(b"HTTP/1.1 200") < 2 or not data.endswith(b'{"version": 1}'):
             chunk = s.recv(65536)
@@ -226,7 +241,8 @@ def test_resolve_target_stays_inside(bundle):
 @pytest.mark.parametrize("method", ["POST", "PUT", "DELETE", "OPTIONS", "PATCH", "TRACE", "CONNECT", "BREW"])
 def test_other_methods_405(server, method):
     target = "127.0.0.1:80" if method == "CONNECT" else "/index.html"
-    response = raw(server.port, f"{method} {target} HTTP/1.1\r\nHost: x\r\nContent-Length: 5\r\n\r\nhello".encode())
+    response = raw(server.port,
+                   f"{method} {target} HTTP/1.1\r\nHost: localhost\r\nContent-Length: 5\r\n\r\nhello".encode())
     assert status_of(response) == 405
     assert header(response, "Allow") == "GET, HEAD"
     assert header(response, "Connection") == "close"
@@ -235,12 +251,12 @@ def test_other_methods_405(server, method):
 def test_large_post_body_not_read(server):
     """A huge upload is refused at once: the reply arrives although the body is never sent in full."""
     with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
-        s.sendall(b"POST /upload HTTP/1.1\r\nHost: x\r\nContent-Length: 1000000000\r\n\r\n" + b"x" * 1000)
+        s.sendall(b"POST /upload HTTP/1.1\r\nHost: localhost\r\nContent-Length: 1000000000\r\n\r\n" + b"x" * 1000)
         assert status_of(s.recv(4096)) == 405
 
 
 def test_oversize_url_414(server):
-    response = raw(server.port, b"GET /" + b"a" * 10_000 + b" HTTP/1.1\r\nHost: x\r\n\r\n")
+    response = raw(server.port, b"GET /" + b"a" * 10_000 + b" HTTP/1.1\r\nHost: localhost\r\n\r\n")
     assert status_of(response) == 414
 
 
@@ -259,15 +275,93 @@ def test_header_bytes_too_large(server):
 
 
 def test_get_with_body_refused(server):
-    response = raw(server.port, b"GET / HTTP/1.1\r\nHost: x\r\nContent-Length: 11\r\n\r\nhello world")
+    response = raw(server.port, b"GET / HTTP/1.1\r\nHost: localhost\r\nContent-Length: 11\r\n\r\nhello world")
     assert status_of(response) in (400, 413)
-    response = raw(server.port, b"GET / HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n5\r\nhello\r\n0\r\n\r\n")
+    response = raw(server.port,
+                   b"GET / HTTP/1.1\r\nHost: localhost\r\nTransfer-Encoding: chunked\r\n\r\n5\r\nhello\r\n0\r\n\r\n")
     assert status_of(response) in (400, 413)
 
 
 @pytest.mark.parametrize("request_line", [b"GET /\r\n", b"GET / HTTP/1.1 extra\r\n", b"GET / FTP/1.0\r\n"])
 def test_malformed_request_line(server, request_line):
     assert status_of(raw(server.port, request_line + b"\r\n")) in (400, 505)
+
+
+# --- only requests that name this server (DNS rebinding) -------------------------------------
+
+# "{port}" is the server's port, "{other}" another one.
+ALLOWED_HOSTS = ["127.0.0.1:{port}", "localhost:{port}", "LocalHost:{port}", "localhost", "127.0.0.1",
+                 "[::1]:{port}", "[::1]", "[0:0:0:0:0:0:0:1]:{port}", "localhost:"]
+FOREIGN_HOSTS = ["evil.example:{port}", "evil.example", "localhost:{other}", "127.0.0.1:{other}", "[::1]:{other}",
+                 "localhost.evil.example:{port}", "localhost.:{port}", "127.0.0.2:{port}", "0.0.0.0:{port}",
+                 "192.0.2.7:{port}"]
+MALFORMED_HOSTS = ["", "localhost:abc", "localhost:99999", "[::1", "[::1]x", "::1", "user@localhost:{port}",
+                   "localhost:{port}, evil.example", "ev il.example", "%6cocalhost"]
+
+
+def _host_status(port: int, host: str) -> tuple[int, bytes]:
+    response = get(port, "/", host=host.format(port=port, other=port % 65535 + 1))
+    return status_of(response), response
+
+
+@pytest.mark.parametrize("host", ALLOWED_HOSTS)
+def test_own_host_is_served(server, host):
+    status, response = _host_status(server.port, host)
+    assert status == 200 and body_of(response) == INDEX
+
+
+@pytest.mark.parametrize("host", FOREIGN_HOSTS)
+def test_foreign_host_403(server, host):
+    status, response = _host_status(server.port, host)
+    assert status == 403 and INDEX not in response
+
+
+@pytest.mark.parametrize("host", MALFORMED_HOSTS)
+def test_malformed_host_400(server, host):
+    status, response = _host_status(server.port, host)
+    assert status == 400 and INDEX not in response
+
+
+def test_missing_or_repeated_host(server):
+    assert status_of(raw(server.port, b"GET / HTTP/1.1\r\nConnection: close\r\n\r\n")) == 400  # RFC 9112 3.2
+    assert status_of(raw(server.port, b"GET / HTTP/1.0\r\n\r\n")) == 200  # HTTP/1.0 need not send one
+    twice = f"Host: 127.0.0.1:{server.port}\r\n"
+    assert status_of(get(server.port, "/", extra=twice)) == 400
+
+
+def test_absolute_form_target_counts_as_host(server):
+    port = server.port
+    assert status_of(get(port, f"http://evil.example:{port}/")) == 403
+    assert status_of(raw(port, f"GET http://evil.example:{port}/ HTTP/1.0\r\n\r\n".encode())) == 403
+    response = get(port, f"http://localhost:{port}/app.js", host="evil.example")  # RFC 9112 3.2.2: Host ignored
+    assert status_of(response) == 200 and body_of(response) == APP_JS
+    assert status_of(get(port, f"http://user@localhost:{port}/")) == 400
+
+
+def test_ipv6_loopback_bind(bundle):
+    try:
+        srv = BundleServer(bundle, host="::1", port=0).start()
+    except PPONeRFError:
+        pytest.skip("no IPv6 loopback here")
+    with srv, socket.create_connection(("::1", srv.port), timeout=5) as s:
+        s.sendall(f"GET / HTTP/1.1\r\nHost: [::1]:{srv.port}\r\nConnection: close\r\n\r\n".encode())
+        assert status_of(s.recv(4096)) == 200
+        assert srv.url == f"http://[::1]:{srv.port}/"
+
+
+def test_host_policy_of_binds():
+    """Policy only (no socket): loopback binds answer to loopback names; wider binds to IP literals and this machine."""
+    loopback = HostPolicy("localhost", "127.0.0.1", 7007)
+    assert loopback.allows("localhost", 7007) and loopback.allows("::1", None) and loopback.allows("127.0.0.1", 7007)
+    assert not loopback.allows("192.0.2.7", 7007) and not loopback.allows(socket.gethostname().lower(), 7007)
+    wide = HostPolicy("0.0.0.0", "0.0.0.0", 7007)
+    assert wide.allows("192.0.2.7", 7007) and wide.allows("2001:db8::7", 7007) and wide.allows("localhost", None)
+    assert wide.allows(socket.gethostname().lower(), 7007)
+    assert not wide.allows("192.0.2.7", 7008) and not wide.allows("evil.example", 7007)
+    lan = HostPolicy("192.0.2.7", "192.0.2.7", 7007)
+    assert lan.allows("192.0.2.7", 7007) and lan.allows("localhost", 7007) and not lan.allows("evil.example", 7007)
+    assert parse_authority("[::1]:80") == ("::1", 80) and parse_authority("LOCALHOST") == ("localhost", None)
+    assert parse_authority("::1") is None and parse_authority("a:0") is None
 
 
 # --- many clients, slow clients, clients that leave ------------------------------------------
@@ -300,30 +394,29 @@ def test_idle_client_does_not_block_others(server):
             s.close()
 
 
-def test_idle_and_trickling_clients_are_cut_off(server):
-    server._httpd.client_timeout = 0.5
-    with socket.create_connection(("127.0.0.1", server.port), timeout=3) as s:
-        start = time.monotonic()
-        assert s.recv(1024) == b""  # silent client: closed after the timeout
-        assert time.monotonic() - start < 2.5
-    with socket.create_connection(("127.0.0.1", server.port), timeout=0.1) as s:
-        # Slowloris: one byte every 0.1 s never trips a per-read timeout, only the request deadline.
-        s.sendall(b"GET / HTTP/1.1\r\n")
-        start, closed = time.monotonic(), False
-        while time.monotonic() - start < 4 and not closed:
-            try:
-                s.send(b"X")
-                closed = s.recv(1024) == b""
-            except socket.timeout:
-                pass
-            except OSError:
-                closed = True
-        assert closed and time.monotonic() - start < 3
+def test_idle_and_trickling_clients_are_cut_off(bundle):
+    with BundleServer(bundle, port=0, client_timeout=0.5) as server:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=3) as s:
+            start = time.monotonic()
+            assert s.recv(1024) == b""  # silent client: closed after the timeout
+            assert time.monotonic() - start < 2.5
+        with socket.create_connection(("127.0.0.1", server.port), timeout=0.1) as s:
+            # Slowloris: one byte every 0.1 s never trips a per-read timeout, only the request deadline.
+            s.sendall(b"GET / HTTP/1.1\r\n")
+            start, closed = time.monotonic(), False
+            while time.monotonic() - start < 4 and not closed:
+                try:
+                    s.send(b"X")
+                    closed = s.recv(1024) == b""
+                except socket.timeout:
+                    pass
+                except OSError:
+                    closed = True
+            assert closed and time.monotonic() - start < 3
 
 
 def test_beyond_max_connections_gets_503(bundle):
     with BundleServer(bundle, port=0, max_connections=1) as srv:
-        srv._httpd.slot_wait = 0.3
         hog = socket.create_connection(("127.0.0.1", srv.port))
         time.sleep(0.2)  # let the hog take the only slot
         try:
@@ -334,12 +427,91 @@ def test_beyond_max_connections_gets_503(bundle):
         assert fetch(srv.url)[2] == INDEX
 
 
+def wait_until_served(port: int, within: float) -> float:
+    """Seconds until a plain GET / gets 200 (a freed slot), failing after ``within``."""
+    start = time.monotonic()
+    while True:
+        if status_of(get(port, "/")) == 200:
+            return time.monotonic() - start
+        assert time.monotonic() - start < within, "no slot came free"
+        time.sleep(0.05)
+
+
+def test_connection_flood_starts_no_thread_beyond_the_limit(bundle):
+    limit, extra = 4, 40
+    with BundleServer(bundle, port=0, max_connections=limit) as srv:
+        time.sleep(0.1)
+        before = peak = threading.active_count()
+        start = time.monotonic()
+        socks = []
+        try:
+            for _ in range(limit + extra):  # none of them sends anything
+                socks.append(socket.create_connection(("127.0.0.1", srv.port), timeout=5))
+                peak = max(peak, threading.active_count())
+            replies = {s: b"" for s in socks}
+            while sum(r.endswith(b"\n503 Service Unavailable\n") for r in replies.values()) < extra:
+                assert time.monotonic() - start < 3, "the connections beyond the limit got no 503"
+                for s in select.select(socks, [], [], 0.1)[0]:
+                    replies[s] += s.recv(4096)
+                peak = max(peak, threading.active_count())
+            assert sum(status_of(r) == 503 for r in replies.values() if r) == extra
+            assert sum(r == b"" for r in replies.values()) == limit  # the served ones, still waiting
+            assert peak <= before + limit  # one thread per slot, none for the refused
+        finally:
+            for s in socks:
+                s.close()
+        assert wait_until_served(srv.port, 3) < 3
+
+
+def test_slow_reader_is_cut_and_its_slot_freed(bundle):
+    with open(bundle / "big.bin", "wb") as f:
+        f.truncate(64 * 1024 * 1024)  # sparse: more than any socket buffers hold, no disk used
+    with BundleServer(bundle, port=0, max_connections=1, client_timeout=30, connection_timeout=30,
+                      min_send_rate=64 * 1024, rate_window=0.75) as srv:
+        s = socket.socket()
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        s.connect(("127.0.0.1", srv.port))
+        try:
+            s.sendall(b"GET /big.bin HTTP/1.1\r\nHost: localhost\r\n\r\n")
+            start = time.monotonic()
+            assert status_of(s.recv(4096)) == 200  # and never read again
+            assert status_of(get(srv.port, "/")) == 503  # it holds the only slot while the server sends
+            wait_until_served(srv.port, 5)
+            assert time.monotonic() - start < 4  # cut within two windows (1.5 s), its slot free again
+        finally:
+            s.close()
+
+
+def test_connection_deadline(bundle):
+    with open(bundle / "big.bin", "wb") as f:
+        f.truncate(64 * 1024 * 1024)
+    with BundleServer(bundle, port=0, client_timeout=1, connection_timeout=1.5, min_send_rate=0) as srv:
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=5) as s:
+            # Keep-alive while an idle wait (1 s) fits before the deadline, then "Connection: close".
+            request = b"GET /app.js HTTP/1.1\r\nHost: localhost\r\n\r\n"
+            s.sendall(request)
+            assert header(one_response(s), "Connection") is None
+            time.sleep(0.6)
+            s.sendall(request)
+            assert header(one_response(s), "Connection") == "close"
+        # A download that keeps a (low) rate is still cut at the connection's deadline.
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=5) as s:
+            s.sendall(b"GET /big.bin HTTP/1.1\r\nHost: localhost\r\n\r\n")
+            start, received = time.monotonic(), 0
+            with pytest.raises(ConnectionResetError):  # cut, not ended: the kernel's buffer is dropped too
+                while chunk := s.recv(4096):
+                    received += len(chunk)
+                    time.sleep(0.01)
+                    assert time.monotonic() - start < 4
+            assert received < 16 * 1024 * 1024 and 1.2 < time.monotonic() - start < 3
+
+
 def test_client_disconnect_mid_download(server, capfd):
     for _ in range(3):
         s = socket.socket()
         s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # so the server is still writing
         s.connect(("127.0.0.1", server.port))
-        s.sendall(b"GET /weights.bin HTTP/1.1\r\nHost: x\r\n\r\n")
+        s.sendall(b"GET /weights.bin HTTP/1.1\r\nHost: localhost\r\n\r\n")
         assert status_of(s.recv(4096)) == 200
         s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # reset, not FIN
         s.close()

@@ -49,17 +49,27 @@ def _inside(root: str, real: str) -> bool:
     return rel == "." or not any(part.startswith(".") for part in Path(rel).parts)
 
 
+def split_target(target: str) -> tuple[str | None, str] | None:
+    """``(authority, path)`` of an absolute-form target (RFC 9112 3.2.2), ``(None, target)`` of any
+    other; None where the URL does not parse. The authority is the request's Host (hosts.py)."""
+    if target[:7].lower() == "http://" or target[:8].lower() == "https://":
+        try:
+            parts = urlsplit(target)
+        except ValueError:
+            return None
+        return parts.netloc, parts.path or "/"
+    return None, target
+
+
 def resolve_target(root: str, target: str) -> tuple[int, str]:
     """Map a request target to ``(200, file path)``, ``(301, redirect location)``, ``(400, "")`` or ``(404, "")``.
 
     ``root`` must already be a realpath. Nothing outside it is ever returned, whatever the encoding.
     """
-    if target[:7].lower() == "http://" or target[:8].lower() == "https://":
-        try:  # absolute-form (RFC 9112 3.2.2): the host part is irrelevant to a file server
-            target = urlsplit(target).path or "/"
-        except ValueError:
-            return 400, ""
-    path = target.split("#", 1)[0].split("?", 1)[0]
+    split = split_target(target)
+    if split is None:
+        return 400, ""
+    path = split[1].split("#", 1)[0].split("?", 1)[0]
     if not path.startswith("/") or not path.isascii() or _BAD_PERCENT.search(path):
         return 400, ""
     try:

@@ -2,8 +2,9 @@
 
 It is meant for localhost viewing while training runs, but it is written as if the port were
 reachable by anyone: requests are parsed with tight bounds, only files under the root are ever
-opened, and a slow or hostile client can hold a connection slot for at most ``client_timeout``.
-Standard library only.
+opened, only requests that name this server in their Host are served (hosts.py: DNS rebinding),
+connections beyond the limit are refused before a thread starts, and a slow or hostile client
+holds a connection slot for at most ``connection_timeout``. Standard library only.
 """
 
 from __future__ import annotations
@@ -13,23 +14,20 @@ import http.client
 import io
 import math
 import os
-import socket
-import socketserver
 import stat
 import sys
 import threading
 import time
-import traceback
 from datetime import timezone
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from pathlib import Path
 
 from ppo_nerf.errors import PPONeRFError
 
-from .paths import content_type, resolve_target
-from .sockets import DeadlineReader, linger_close
+from .connections import SERVER_NAME, ServerLimits, SlottedServer
+from .paths import content_type, resolve_target, split_target
+from .sockets import DeadlineReader, PacedWriter, linger_close
 
-SERVER_NAME = "ppo-nerf"
 MAX_HEADERS = 64
 MAX_HEADER_BYTES = 16 * 1024
 CHUNK_BYTES = 256 * 1024
@@ -37,9 +35,6 @@ CHUNK_BYTES = 256 * 1024
 # O_NONBLOCK: opening a FIFO swapped in at that moment must not hang the thread.
 _OPEN_FLAGS = (os.O_RDONLY | getattr(os, "O_BINARY", 0) | getattr(os, "O_NOFOLLOW", 0)
                | getattr(os, "O_NONBLOCK", 0))
-_BUSY_REPLY = (b"HTTP/1.1 503 Service Unavailable\r\nServer: " + SERVER_NAME.encode()
-               + b"\r\nContent-Type: text/plain; charset=utf-8\r\nContent-Length: 24\r\nRetry-After: 1"
-               b"\r\nConnection: close\r\n\r\n503 Service Unavailable\n")
 
 
 def _printable(text: str) -> str:
@@ -59,16 +54,20 @@ class _Reject(Exception):
 class _Handler(BaseHTTPRequestHandler):
     """GET/HEAD of files under the server's root; everything else is refused early."""
 
-    server: _Server
+    server: SlottedServer
     protocol_version = "HTTP/1.1"  # keep-alive: a viewer fetches a dozen modules at once
     disable_nagle_algorithm = True  # headers and a small body go out as two writes
 
     def setup(self) -> None:
-        self.timeout = self.server.client_timeout
+        limits = self.server.limits
+        self.timeout = limits.client_timeout
+        self._deadline = time.monotonic() + limits.connection_timeout  # one for the whole connection
         super().setup()
         self.rfile.close()  # drop makefile()'s reference, or the socket outlives close()
         self._reader = DeadlineReader(self.connection, self.timeout)
         self.rfile = io.BufferedReader(self._reader)
+        self.wfile = self._writer = PacedWriter(self.connection, limits.min_send_rate, limits.rate_window)
+        self._writer.deadline = self._deadline
 
     def version_string(self) -> str:
         return SERVER_NAME
@@ -85,15 +84,13 @@ class _Handler(BaseHTTPRequestHandler):
         self.close_connection = True  # until a complete, acceptable request says otherwise
         try:
             try:
-                self._reader.deadline = time.monotonic() + self.timeout
+                self._reader.deadline = min(time.monotonic() + self.timeout, self._deadline)
                 if not self._read_request():
                     return
                 self._reader.deadline = math.inf
-                self.connection.settimeout(self.timeout)
                 self._respond()
             except _Reject as rej:
                 self.close_connection = True
-                self.connection.settimeout(self.timeout)
                 self._send_status(rej.status, rej.headers)
                 linger_close(self.connection)
         except (ConnectionError, TimeoutError):
@@ -101,7 +98,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _read_request(self) -> bool:
         """Read and check the request line and headers; False when the client sent nothing."""
-        limit = self.server.max_url_bytes
+        limit = self.server.limits.max_url_bytes
         line = self.rfile.readline(limit + 1)
         if line in (b"\r\n", b"\n"):  # RFC 9112 2.2: tolerate a stray CRLF between requests
             line = self.rfile.readline(limit + 1)
@@ -131,8 +128,16 @@ class _Handler(BaseHTTPRequestHandler):
                 raise _Reject(400)
             if int(value) > 0:
                 raise _Reject(413)
+        target = split_target(self._target)
+        if target is None:
+            raise _Reject(400)
+        status = self.server.hosts.status(self.headers.get_all("Host") or [], target[0], version == "HTTP/1.1")
+        if status != 200:
+            raise _Reject(status)
         connection = self.headers.get("Connection", "").lower()
-        self.close_connection = version == "HTTP/1.0" or "close" in connection
+        # Near the connection's deadline, say so: the client must not reuse a connection about to be cut.
+        ending = time.monotonic() + self.timeout > self._deadline
+        self.close_connection = version == "HTTP/1.0" or "close" in connection or ending
         return True
 
     def _read_headers(self) -> http.client.HTTPMessage:
@@ -163,6 +168,10 @@ class _Handler(BaseHTTPRequestHandler):
             self._send_status(404)
         else:
             self._send_file(value)
+
+    def send_response(self, code: int, message: str | None = None) -> None:
+        self._writer.restart()  # each response is paced on its own: idle time before it is not slow reading
+        super().send_response(code, message)
 
     def _send_status(self, status: int, headers: tuple[tuple[str, str], ...] = ()) -> None:
         """A short plain-text reply for anything that is not a file."""
@@ -240,74 +249,6 @@ class _Handler(BaseHTTPRequestHandler):
             self.close_connection = True
 
 
-class _Server(ThreadingHTTPServer):
-    """A threading HTTP server with a cap on concurrently served connections."""
-
-    allow_reuse_address = True  # restart right away despite TIME_WAIT sockets
-    allow_reuse_port = False  # never share the port with (or steal it from) another process
-    daemon_threads = True
-    block_on_close = False  # stop() must not wait for clients that are still downloading
-    request_queue_size = 128  # the default 5 drops SYNs (1 s retry) when a page opens many at once
-    client_timeout = 10.0  # seconds: idle keep-alive, the whole request head, and each send
-    slot_wait = 2.0  # seconds a connection beyond max_connections waits before a 503
-
-    def __init__(self, host: str, port: int, root: Path, max_connections: int, max_url_bytes: int,
-                 quiet: bool) -> None:
-        if max_connections < 1 or max_url_bytes < 16:
-            raise ValueError("max_connections must be >= 1 and max_url_bytes >= 16")
-        self.root = os.path.realpath(root)
-        self.max_url_bytes = max_url_bytes
-        self.quiet = quiet
-        self.slots = threading.BoundedSemaphore(max_connections)
-        self.active: set[socket.socket] = set()
-        self.active_lock = threading.Lock()
-        self.address_family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        super().__init__((host, port), _Handler)
-
-    def server_bind(self) -> None:
-        # HTTPServer.server_bind calls socket.getfqdn(), a reverse DNS lookup that can take seconds.
-        socketserver.TCPServer.server_bind(self)
-        self.server_name, self.server_port = self.server_address[:2]
-
-    def process_request_thread(self, request: socket.socket, client_address) -> None:
-        # The slot is taken in the worker thread so that a full house never stalls accept().
-        if not self.slots.acquire(timeout=self.slot_wait):
-            try:
-                request.settimeout(1.0)
-                request.sendall(_BUSY_REPLY)
-            except OSError:
-                pass
-            linger_close(request)
-            self.shutdown_request(request)
-            return
-        with self.active_lock:
-            self.active.add(request)
-        try:
-            super().process_request_thread(request, client_address)
-        finally:
-            with self.active_lock:
-                self.active.discard(request)
-            self.slots.release()
-
-    def handle_error(self, request, client_address) -> None:
-        error = sys.exc_info()[1]
-        if isinstance(error, (ConnectionError, TimeoutError)):
-            return  # a client that went away is routine, not worth a traceback
-        sys.stderr.write(f"{SERVER_NAME}: error serving {client_address[0]}: {error!r}\n")
-        if not self.quiet:
-            traceback.print_exc()
-
-    def server_close(self) -> None:
-        super().server_close()
-        # Cut open keep-alive connections too, or they would go on being served after stop().
-        with self.active_lock:
-            for sock in self.active:
-                try:
-                    sock.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
-
-
 class BundleServer:
     """Serve a web bundle folder over HTTP (GET and HEAD only), from a daemon thread or the caller's.
 
@@ -315,15 +256,16 @@ class BundleServer:
     ...     print(server.url)
     """
 
-    def __init__(self, root: Path, host: str = "127.0.0.1", port: int = 7007, max_connections: int = 64,
-                 max_url_bytes: int = 4096, quiet: bool = True) -> None:
+    def __init__(self, root: Path, host: str = "127.0.0.1", port: int = 7007, *, quiet: bool = True,
+                 **limits) -> None:
+        """``limits``: fields of ``ServerLimits`` (``max_connections=1``, ``connection_timeout=5``, ...)."""
         root = Path(root)
         if not root.is_dir():
             raise PPONeRFError(f"{root}: no such folder (expected a web bundle with index.html)")
         if not (root / "index.html").is_file():
             raise PPONeRFError(f"{root}: no index.html in this folder (not a web bundle)")
         try:
-            self._httpd = _Server(host, port, root, max_connections, max_url_bytes, quiet)
+            self._httpd = SlottedServer(host, port, root, _Handler, ServerLimits(**limits), quiet)
         except (OSError, OverflowError) as error:  # OverflowError: a port outside 0-65535
             reason = getattr(error, "strerror", None) or str(error)
             raise PPONeRFError(f"cannot listen on {host}:{port}: {reason} (pick another --port)") from None
