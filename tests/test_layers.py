@@ -24,7 +24,7 @@ LAYERS = [
     # 3-5: composed into a model, built from a config, saved and loaded as a run
     ["ppo_nerf.configs"],
     ["ppo_nerf.models"],
-    ["ppo_nerf.pipeline"],
+    ["ppo_nerf.checkpoints", "ppo_nerf.pipeline"],
     # 6-9: what is done with runs
     ["ppo_nerf.eval"],
     ["ppo_nerf.engine"],

@@ -114,3 +114,17 @@ def test_ppo_learns_toy_bandit_best_mask(advantage):
     assert torch.equal(greedy, best)
     assert set(stats) >= {"ppo/policy_loss", "ppo/value_loss", "ppo/entropy", "ppo/approx_kl", "ppo/clipfrac",
                           "ppo/explained_variance"}
+
+
+def test_a_non_finite_minibatch_is_skipped_not_applied():
+    k = 8
+    pol = BitPolicy(k)
+    opt = torch.optim.Adam(pol.parameters(), lr=0.05)
+    states = torch.zeros(16, 1)
+    bits = torch.ones(16, k, dtype=torch.bool)
+    old_lp = bernoulli_log_prob(pol.actor(states).detach(), bits)
+    returns = torch.full((16,), float("nan"))  # a NaN reward reaches every minibatch's value loss
+    batch = Rollout(states, bits, old_lp, torch.ones_like(bits), torch.ones(16, k), returns, torch.zeros(16))
+    stats = ppo_update(pol.actor, pol.critic, list(pol.parameters()), opt, batch, PPOConfig(epochs=2, minibatches=4))
+    assert stats["ppo/nonfinite_minibatches"] == 8
+    assert torch.equal(pol.logits, torch.zeros(k)) and bool(torch.isfinite(pol.v).all())

@@ -9,7 +9,8 @@ from ppo_nerf.configs import PRESETS, RunConfig, config_from_dict, config_to_dic
 from ppo_nerf.engine.trainer import train
 from ppo_nerf.eval.evaluate import evaluate
 from ppo_nerf.eval.render import render
-from ppo_nerf.pipeline import list_checkpoints, load_run
+from ppo_nerf.checkpoints import list_checkpoints
+from ppo_nerf.pipeline import load_run
 
 
 @pytest.mark.parametrize("name", ["ngp-occ", "ngp-uniform", "nerf"])

@@ -1,18 +1,23 @@
 """`ppo-nerf` command line: thin entry points over the library.
 
-Every user mistake (a bad dataset, a corrupt checkpoint, a bad flag) is a PPONeRFError and is
-printed as one line with a non-zero exit code.
+Exit codes: 0 done; 1 failure (a run that could not go on, or a bug: one line, `--debug` for the
+traceback); 2 user error (a bad dataset, flag, run folder or checkpoint: a PPONeRFError, one line
+that names the file and the problem); 130 / 143 interrupted by SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Optional, Sequence
 
-from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.errors import PPONeRFError, TrainingError
+
+EXIT_DONE, EXIT_FAILURE, EXIT_USER_ERROR, EXIT_SIGINT, EXIT_SIGTERM = 0, 1, 2, 130, 143
 
 
 def _positive_int(text: str) -> int:
@@ -41,33 +46,68 @@ def cmd_make_scene(args) -> int:
     return 0
 
 
+def _set_budget(cfg, args) -> None:
+    if args.max_steps is not None:
+        cfg.train.max_steps = args.max_steps
+        cfg.train.max_time = args.max_time
+    elif args.max_time is not None:
+        cfg.train.max_steps = 10 ** 9  # the time budget decides
+        cfg.train.max_time = args.max_time
+    if args.keep_every is not None:
+        cfg.train.keep_every = args.keep_every
+
+
 def build_train_config(args):
     from ppo_nerf.configs import preset
 
+    if args.data is None or args.preset is None:
+        raise PPONeRFError("train needs --data and --preset (or --resume RUN to continue a run)")
     cfg = preset(args.preset)
     cfg.data = str(args.data)
-    cfg.downscale = args.downscale
-    cfg.seed = args.seed
+    cfg.downscale = args.downscale if args.downscale is not None else 1
+    cfg.seed = args.seed if args.seed is not None else 0
     cfg.device = args.device
-    if args.max_steps is not None:
-        cfg.train.max_steps = args.max_steps
-    elif args.max_time is not None:
-        cfg.train.max_steps = 10 ** 9  # the time budget decides
-    if args.max_time is not None:
-        cfg.train.max_time = args.max_time
-    if getattr(args, "log2_hashmap_size", None) is not None:
+    _set_budget(cfg, args)
+    if args.log2_hashmap_size is not None:
         cfg.model.ngp.grid.log2_hashmap_size = args.log2_hashmap_size
     return cfg
 
 
-def cmd_train(args) -> int:
-    from ppo_nerf.engine.trainer import train
+def resume_config(args):
+    """The run's own config with the new budget; a flag that would make it another run is an error."""
+    from ppo_nerf.pipeline import load_config
 
-    cfg = build_train_config(args)
-    out = Path(args.output)
-    if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not args.overwrite:
-        raise PPONeRFError(f"{out}: already holds a trained run (pass --overwrite to train over it, or pick "
-                           f"another --output)")
+    run = Path(args.resume)
+    cfg = load_config(run)
+    if args.output is not None and Path(args.output).resolve() != run.resolve():
+        raise PPONeRFError(f"--resume {run} trains into that run folder; drop --output {args.output}")
+    if args.preset is not None and args.preset != cfg.method:
+        raise PPONeRFError(f"--resume {run}: the run is {cfg.method!r}, not --preset {args.preset!r}")
+    if args.data is not None and Path(args.data).resolve() != Path(cfg.data).resolve():
+        raise PPONeRFError(f"--resume {run}: the run trains on {cfg.data}, not --data {args.data}")
+    for flag, given, have in (("--downscale", args.downscale, cfg.downscale), ("--seed", args.seed, cfg.seed),
+                              ("--log2-hashmap-size", args.log2_hashmap_size, cfg.model.ngp.grid.log2_hashmap_size)):
+        if given is not None and given != have:
+            raise PPONeRFError(f"--resume {run}: the run has {flag} {have}; it cannot change on resume")
+    if args.overwrite:
+        raise PPONeRFError("--resume continues a run; --overwrite would start it anew: give one of them")
+    cfg.device = args.device
+    _set_budget(cfg, args)
+    return cfg
+
+
+def cmd_train(args) -> int:
+    from ppo_nerf.engine.trainer import EXIT_CODES, train
+
+    if args.resume is not None:
+        cfg, out, resume = resume_config(args), Path(args.resume), True
+    else:
+        if args.output is None:
+            raise PPONeRFError("train needs --output RUN (or --resume RUN to continue a run)")
+        cfg, out, resume = build_train_config(args), Path(args.output), False
+        if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not args.overwrite:
+            raise PPONeRFError(f"{out}: already holds a trained run (continue it with --resume {out}, pass "
+                               f"--overwrite to train over it, or pick another --output)")
     preview = None
     if args.view:
         if cfg.model.field_type != "ngp":
@@ -77,11 +117,11 @@ def cmd_train(args) -> int:
         preview = LivePreview(out, cfg, host=args.host, port=args.port, every=args.view_every,
                               open_browser=not args.no_browser)
     try:
-        train(cfg, out, on_step=preview)
+        summary = train(cfg, out, on_step=preview, resume=resume)
     finally:
         if preview is not None:
             preview.close()
-    return 0
+    return EXIT_CODES.get(summary["stopped_by"], EXIT_DONE)
 
 
 def cmd_export(args) -> int:
@@ -189,7 +229,10 @@ def _add_server_args(s: argparse.ArgumentParser) -> None:
 def make_parser() -> argparse.ArgumentParser:
     from ppo_nerf.configs import PRESETS
 
-    p = argparse.ArgumentParser(prog="ppo-nerf", description="Fast neural view synthesis with a PPO-trained sampler.")
+    p = argparse.ArgumentParser(prog="ppo-nerf", description="Fast neural view synthesis with a PPO-trained sampler.",
+                                epilog="exit codes: 0 done, 1 failure, 2 user error, 130/143 interrupted "
+                                       "(SIGINT/SIGTERM)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error (also PPO_NERF_DEBUG=1)")
     sub = p.add_subparsers(dest="command", required=True)
     device_help = "auto (CUDA where available), cpu or cuda"
 
@@ -200,21 +243,26 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_make_scene)
 
-    s = sub.add_parser("train", help="train a preset on a dataset")
-    s.add_argument("--data", required=True, help="dataset folder (Blender or instant-ngp transforms)")
-    s.add_argument("--preset", required=True, choices=sorted(PRESETS), help="method")
-    s.add_argument("--downscale", type=_positive_int, default=1, help="integer image downscale")
-    s.add_argument("--max-steps", type=_positive_int, default=None, help="stop after this many steps")
-    s.add_argument("--max-time", type=_positive_float, default=None, help="stop after this many seconds, then save")
+    s = sub.add_parser("train", help="train a preset on a dataset, or continue a run (--resume)")
+    s.add_argument("--data", default=None, help="dataset folder (Blender or instant-ngp transforms)")
+    s.add_argument("--preset", default=None, choices=sorted(PRESETS), help="method")
+    s.add_argument("--resume", default=None, metavar="RUN",
+                   help="continue RUN from its last good checkpoint (with --max-steps/--max-time: the run's new total)")
+    s.add_argument("--downscale", type=_positive_int, default=None, help="integer image downscale (default 1)")
+    s.add_argument("--max-steps", type=_positive_int, default=None, help="stop after this many steps (in all)")
+    s.add_argument("--max-time", type=_positive_float, default=None,
+                   help="stop after this many seconds of training (in all), then save")
+    s.add_argument("--keep-every", type=_positive_int, default=None, metavar="N",
+                   help="keep the checkpoints of every N-th step besides the last two")
     s.add_argument("--device", default="auto", help=device_help)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     s.add_argument("--log2-hashmap-size", type=int, choices=range(12, 25), default=None, metavar="12..24",
                    help="log2 of the hash table size T per level (default 19; smaller = smaller web bundle)")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
     s.add_argument("--view", action="store_true", help="serve a live web preview that refreshes while training")
     s.add_argument("--view-every", type=_positive_float, default=15.0, help="seconds between live re-exports")
     _add_server_args(s)
-    s.add_argument("--output", required=True, help="run folder")
+    s.add_argument("--output", default=None, help="run folder")
     s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("eval", help="evaluate a run on a split")
@@ -281,18 +329,49 @@ def make_parser() -> argparse.ArgumentParser:
     return p
 
 
+def join_matrix_values(argv: list[str]) -> list[str]:
+    """``--c2w "-0.99 0.1 ..."`` as ``--c2w=-0.99 0.1 ...``: argparse takes a value that starts with
+    a minus for a flag, and most camera matrices start with one."""
+    out = []
+    i = 0
+    while i < len(argv):
+        if argv[i] == "--c2w" and i + 1 < len(argv):
+            out.append(f"--c2w={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = make_parser()
-    args = parser.parse_args(argv)
+    raw = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(join_matrix_values(raw))
     args.argv = None if argv is None else list(argv)
+    debug = args.debug or os.environ.get("PPO_NERF_DEBUG") == "1"
     try:
         return args.func(args)
     except PPONeRFError as e:
+        if debug:
+            traceback.print_exc()
         print(f"ppo-nerf {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USER_ERROR
     except KeyboardInterrupt:
         print(f"ppo-nerf {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_SIGINT
+    except TrainingError as e:
+        if debug:
+            traceback.print_exc()
+        print(f"ppo-nerf {args.command}: failed: {e}", file=sys.stderr)
+        return EXIT_FAILURE
+    except Exception as e:  # a bug, not the user's doing: one line, the traceback on request
+        if debug:
+            raise
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        print(f"ppo-nerf {args.command}: internal error: {type(e).__name__}: {first[:300]} "
+              f"(run with --debug for the traceback)", file=sys.stderr)
+        return EXIT_FAILURE
 
 
 if __name__ == "__main__":

@@ -89,6 +89,10 @@ class TrainConfig:
     """Steps between checkpoints (the final step is always saved)."""
     keep_checkpoints: int = 2
     """Older checkpoints beyond this many are deleted."""
+    keep_every: int = 0
+    """Checkpoints at multiples of this step are kept beyond ``keep_checkpoints`` (0: none pinned)."""
+    max_nonfinite_steps: int = 20
+    """A non-finite loss or gradient skips that step's update; this many in a row stop the run."""
     render_chunk: int = 4096
     """Rays per chunk when rendering whole images."""
 
@@ -113,6 +117,9 @@ class RunConfig:
     """Field and sampler."""
     train: TrainConfig = field(default_factory=TrainConfig)
     """Optimisation."""
+    sessions: tuple = ()
+    """Each time training ran in this run folder: the first start and every ``--resume``, with the
+    step it started from, the budget it had and when (written by the trainer)."""
 
 
 def _ngp_occ() -> RunConfig:

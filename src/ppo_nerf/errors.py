@@ -14,3 +14,9 @@ class DatasetError(PPONeRFError):
 
 class CheckpointError(PPONeRFError):
     """A run folder, its config.json or a checkpoint is missing or corrupt."""
+
+
+class TrainingError(Exception):
+    """A run that could not go on through no mistake of the user's input (non-finite values that
+    persist, a disk that filled up): the CLI prints it as one line and exits with code 1, and the
+    last good checkpoint is left as it was."""

@@ -1,19 +1,19 @@
-"""Build a model from a config; save and load runs (config.json + checkpoints)."""
+"""Build a model from a config; save and load runs (config.json + checkpoints, see checkpoints.py)."""
 
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Optional
 
 import torch
 
+from ppo_nerf.checkpoints import list_checkpoints, read_checkpoint
 from ppo_nerf.configs import RunConfig, config_from_dict, config_to_dict
 from ppo_nerf.errors import CheckpointError, PPONeRFError
 from ppo_nerf.fields.nerf import NeRFField
 from ppo_nerf.fields.ngp import NGPField
-from ppo_nerf.files import atomic_write, write_json
+from ppo_nerf.files import write_json
 from ppo_nerf.models import Model, NGPModel, VanillaNeRFModel
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
 from ppo_nerf.samplers.occupancy import OccupancyGridSampler
@@ -52,26 +52,9 @@ def build_model(cfg: RunConfig, aabb: torch.Tensor) -> Model:
     return NGPModel(field, sampler)
 
 
-def checkpoint_path(run_dir: Path, step: int) -> Path:
-    return Path(run_dir) / "checkpoints" / f"step-{step:09d}.ckpt"
-
-
-def save_checkpoint(run_dir: Path, model: Model, step: int, aabb: torch.Tensor, keep: int = 2) -> Path:
-    """Tensors and plain types only (loads with weights_only=True); written atomically."""
-    path = checkpoint_path(run_dir, step)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {"step": step, "aabb": aabb.cpu(), "model": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
-    atomic_write(path, lambda f: torch.save(state, f))
-    for old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
-        old.unlink(missing_ok=True)
-    return path
-
-
-def list_checkpoints(run_dir: Path) -> list[Path]:
-    d = Path(run_dir) / "checkpoints"
-    if not d.is_dir():
-        return []
-    return sorted(p for p in d.glob("step-*.ckpt") if re.fullmatch(r"step-\d+\.ckpt", p.name))
+def model_state(model: Model, aabb: torch.Tensor) -> dict:
+    """What a checkpoint needs to rebuild the model: its state dict on the CPU and the scene box."""
+    return {"aabb": aabb.cpu(), "model": {k: v.detach().cpu() for k, v in model.state_dict().items()}}
 
 
 def save_config(run_dir: Path, cfg: RunConfig) -> None:
@@ -95,21 +78,27 @@ def load_config(run_dir: Path) -> RunConfig:
 
 
 def load_run(run_dir: Path, device: torch.device, checkpoint: Optional[Path] = None) -> tuple[RunConfig, Model, int, Path]:
-    """Config, model with its weights on `device` (eval mode), step, checkpoint path."""
+    """Config, model with its weights on `device` (eval mode), step, checkpoint path.
+
+    The latest checkpoint unless one is named; it is verified (checkpoints.read_checkpoint), and a
+    corrupt one is an error, not silently replaced by an older one (`train --resume` falls back)."""
     cfg = load_config(run_dir)
     ckpts = list_checkpoints(run_dir)
     path = Path(checkpoint) if checkpoint else (ckpts[-1] if ckpts else None)
     if path is None:
         raise CheckpointError(f"{Path(run_dir) / 'checkpoints'}: no checkpoint found")
+    state = read_checkpoint(path)
+    return cfg, restore_model(cfg, state, path).to(device).eval(), int(state["step"]), path
+
+
+def restore_model(cfg: RunConfig, state: dict, path: Path) -> Model:
+    """The model of ``cfg`` with a checkpoint's weights (CheckpointError naming ``path`` if they do not fit)."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        aabb = state["aabb"]
-        model = build_model(cfg, aabb)
+        model = build_model(cfg, state["aabb"])
         model.load_state_dict(state["model"])
-        step = int(state["step"])
-    except FileNotFoundError:
-        raise CheckpointError(f"{path}: checkpoint not found") from None
-    except Exception as e:  # a truncated or foreign file: say which and why, in one line
+    except PPONeRFError:
+        raise
+    except Exception as e:  # another preset's or another size's weights
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{path}: corrupt or incompatible checkpoint ({msg})") from None
-    return cfg, model.to(device).eval(), step, path
+        raise CheckpointError(f"{path}: corrupt or incompatible checkpoint ({msg[:200]})") from None
+    return model

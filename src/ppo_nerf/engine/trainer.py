@@ -1,32 +1,48 @@
 """The training loop: random rays from all training images -> sampler -> field -> renderer -> MSE.
 
-Read top to bottom: setup, then one step (learning rate, rays, render, loss, Adam, sampler hook,
-batch resize), then logging, validation and checkpoints.
+Read top to bottom: setup (or resume), then one step (learning rate, rays, render, loss, Adam,
+sampler hook, batch resize), then logging, validation and checkpoints; last, how the run ended.
+
+A run ends when its budget is spent (steps or seconds), on SIGINT/SIGTERM (after the current
+step, with a checkpoint: `ppo-nerf train --resume RUN` continues exactly there), or after too
+many non-finite losses or gradients in a row (each one skips its step; the checkpoints before are
+kept as they were).
 """
 
 from __future__ import annotations
 
+import errno
 import math
+import sys
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Optional
 
 import torch
 from tqdm.auto import tqdm
 
+from ppo_nerf.checkpoints import latest_good_checkpoint, save_checkpoint
 from ppo_nerf.configs import RunConfig
 from ppo_nerf.data.dataset import SceneDataset, load_dataset
 from ppo_nerf.data.images import composite
+from ppo_nerf.engine import state as train_state
 from ppo_nerf.engine.optim import budget_progress, lr_scale, make_optimizer, set_lr
 from ppo_nerf.engine.pixels import PixelSampler
+from ppo_nerf.engine.preflight import check_output_folder, checkpoint_bytes
 from ppo_nerf.engine.run_log import RunLog
+from ppo_nerf.engine.signals import StopRequests
 from ppo_nerf.engine.validation import Validator
+from ppo_nerf.errors import TrainingError
 from ppo_nerf.eval.metrics import psnr_from_mse
 from ppo_nerf.eval.scene_info import scene_info, write_scene_info
 from ppo_nerf.fields.ngp import max_resolution_from_scene
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
-from ppo_nerf.pipeline import build_model, resolve_device, save_checkpoint, save_config
+from ppo_nerf.pipeline import build_model, model_state, resolve_device, restore_model, save_config
+
+EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}
+"""How `ppo-nerf train` exits after a signal (128 + the signal's number, as shells report it)."""
 
 
 def set_scene_resolution(cfg: RunConfig, data: SceneDataset) -> None:
@@ -37,106 +53,189 @@ def set_scene_resolution(cfg: RunConfig, data: SceneDataset) -> None:
 
 
 def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
-          on_step: Optional[Callable[[int, Model], None]] = None) -> dict:
-    """Train a model as `cfg` says and save it in `run_dir`. Returns a summary dict."""
+          on_step: Optional[Callable[[int, Model], None]] = None, resume: bool = False) -> dict:
+    """Train a model as `cfg` says and save it in `run_dir` (with ``resume``, continue the run there
+    from its last good checkpoint). Returns a summary dict; ``summary["stopped_by"]`` says why it ended."""
     run_dir = Path(run_dir)
     device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     tc = cfg.train
+    say = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
 
-    # ---- setup: data, model, optimiser, logs
+    # ---- setup: data, model, optimiser, checks, logs
     train_data = load_dataset(cfg.data, "train", cfg.downscale)
     val_data = load_dataset(cfg.data, "val", cfg.downscale)
     set_scene_resolution(cfg, train_data)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    save_config(run_dir, cfg)
-    write_scene_info(run_dir, train_data)
-
     aabb = train_data.aabb.to(device)
     model = build_model(cfg, train_data.aabb).to(device).train()
     optimizer = make_optimizer(model, tc)
+    progress = train_state.Progress(n_rays=tc.initial_rays)
+    if resume:
+        path, ckpt = latest_good_checkpoint(run_dir, warn=say, require="train_state")
+        model.load_state_dict(restore_model(cfg, ckpt, path).state_dict())
+        progress = train_state.restore(ckpt["train_state"], optimizer, model)
+        say(f"resuming {run_dir} from {path.name} (step {progress.step}, {progress.elapsed:.0f} s trained)")
+    check_output_folder(run_dir, checkpoint_bytes(model, optimizer), tc.keep_checkpoints + 1)
+    cfg.sessions = tuple(cfg.sessions) + ({"started_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                                           "from_step": progress.step, "max_steps": tc.max_steps,
+                                           "max_time": tc.max_time, "resumed": resume},)
+    save_config(run_dir, cfg)
+    write_scene_info(run_dir, train_data)
     pixels = PixelSampler(train_data, device)
     eval_bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
     validator = Validator(val_data, device, eval_bg.cpu(), chunk=tc.render_chunk)
     log = RunLog(run_dir)
 
-    n_rays = tc.initial_rays
-    step = 0
-    rays_seen = 0
-    t0 = time.perf_counter()
+    def checkpoint() -> Path:
+        state = {**model_state(model, train_data.aabb), "train_state": train_state.capture(progress, optimizer, model)}
+        return save_checkpoint(run_dir, state, progress.step, keep=tc.keep_checkpoints, keep_every=tc.keep_every)
+
+    p = progress
+    t0 = time.perf_counter() - p.elapsed  # the budget counts every session of the run
     last_val = -math.inf
     val = {}
+    nonfinite_streak = 0
+    stopped_by = "max_steps"
+    last_saved: Optional[Path] = path if resume else None
     # The bar counts seconds under a time budget, steps otherwise.
     by_time = tc.max_time is not None
-    bar = tqdm(total=round(tc.max_time) if by_time else tc.max_steps, unit="s" if by_time else "step",
-               disable=quiet, dynamic_ncols=True, desc=cfg.method, mininterval=1.0)
+    bar = tqdm(total=round(tc.max_time) if by_time else tc.max_steps, initial=round(p.elapsed) if by_time else p.step,
+               unit="s" if by_time else "step", disable=quiet, dynamic_ncols=True, desc=cfg.method, mininterval=1.0)
     window = _Window()
-    try:
-        while step < tc.max_steps:
-            elapsed = time.perf_counter() - t0
-            if tc.max_time is not None and elapsed >= tc.max_time:
-                break
-            step += 1
-            # ---- one step
-            progress = budget_progress(step, elapsed, tc)
-            set_lr(optimizer, lr_scale(step, progress, tc))
+    stop = StopRequests(quiet)
+    with stop:
+        try:
+            while p.step < tc.max_steps:
+                p.elapsed = time.perf_counter() - t0
+                if tc.max_time is not None and p.elapsed >= tc.max_time:
+                    stopped_by = "max_time"
+                    break
+                if stop.requested:
+                    stopped_by = stop.name
+                    break
+                p.step += 1
+                step = p.step
+                # ---- one step
+                progress_frac = budget_progress(step, p.elapsed, tc)
+                set_lr(optimizer, lr_scale(step, progress_frac, tc))
 
-            rays, rgba = pixels(n_rays, aabb)
-            bg = torch.rand(n_rays, 3, device=device) if tc.random_background else eval_bg.expand(n_rays, 3)
-            target = composite(rgba, bg)
-            out = model.render_rays(rays, bg)
-            loss = model.training_loss(out, target)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            hook_stats = model.update(step, rays=rays, out=out, target=target, background=bg, progress=progress)
+                rays, rgba = pixels(p.n_rays, aabb)
+                bg = torch.rand(p.n_rays, 3, device=device) if tc.random_background else eval_bg.expand(p.n_rays, 3)
+                target = composite(rgba, bg)
+                out = model.render_rays(rays, bg)
+                loss = model.training_loss(out, target)
+                optimizer.zero_grad(set_to_none=True)
+                finite = bool(torch.isfinite(loss))
+                if finite:
+                    loss.backward()
+                    finite = _gradients_finite(optimizer)
+                if finite:
+                    optimizer.step()
+                    hook_stats = model.update(step, rays=rays, out=out, target=target, background=bg,
+                                              progress=progress_frac)
+                    nonfinite_streak = 0
+                else:
+                    # A NaN or inf would reach Adam's moments and from there every hash entry: skip the
+                    # step for the field and the sampler alike.
+                    optimizer.zero_grad(set_to_none=True)
+                    hook_stats = {}
+                    p.skipped_steps += 1
+                    nonfinite_streak += 1
+                    if nonfinite_streak >= tc.max_nonfinite_steps:
+                        stopped_by = "nonfinite"
+                        break
 
-            n_samples = int(out["samples_per_ray"].sum())
-            rays_seen += n_rays
-            window.add(float(loss.detach()), n_samples, n_rays)
-            # Keep the samples per step near the target: this is what bounds time and memory per step.
-            ratio = tc.target_samples_per_step / max(n_samples, 1)
-            n_rays = int(min(max(n_rays * min(max(ratio, 0.5), 2.0), tc.min_rays), tc.max_rays))
+                n_samples = int(out["samples_per_ray"].sum())
+                p.rays_seen += p.n_rays
+                if finite:
+                    window.add(float(loss.detach()), n_samples, p.n_rays)
+                # Keep the samples per step near the target: this is what bounds time and memory per step.
+                ratio = tc.target_samples_per_step / max(n_samples, 1)
+                p.n_rays = int(min(max(p.n_rays * min(max(ratio, 0.5), 2.0), tc.min_rays), tc.max_rays))
 
-            # ---- logging, validation, checkpoints
-            if step % tc.log_every == 0 or step == 1:
-                rec = {"step": step, "time": time.perf_counter() - t0, **window.record(),
-                       "lr": optimizer.param_groups[0]["lr"], "n_rays": n_rays, **hook_stats}
-                log.scalars(rec, step)
-                log.line(rec)
-                bar.set_postfix(step=step, psnr=f"{rec['psnr']:.2f}", spr=f"{rec['samples_per_ray']:.1f}",
-                                rays_s=f"{rec['rays_per_s']:.0f}", val=f"{val.get('psnr', float('nan')):.2f}")
-                window = _Window()
-            if time.perf_counter() - last_val >= tc.val_every_seconds:
+                # ---- logging, validation, checkpoints
+                if step % tc.log_every == 0 or step == 1:
+                    rec = {"step": step, "time": time.perf_counter() - t0, **window.record(),
+                           "lr": optimizer.param_groups[0]["lr"], "n_rays": p.n_rays,
+                           "skipped_steps": p.skipped_steps, **hook_stats}
+                    log.scalars(rec, step)
+                    log.line(rec)
+                    bar.set_postfix(step=step, psnr=f"{rec['psnr']:.2f}", spr=f"{rec['samples_per_ray']:.1f}",
+                                    rays_s=f"{rec['rays_per_s']:.0f}", val=f"{val.get('psnr', float('nan')):.2f}")
+                    window = _Window()
+                if time.perf_counter() - last_val >= tc.val_every_seconds:
+                    val = validator(model)
+                    last_val = time.perf_counter()
+                    log.scalars(val, step, prefix="val")
+                    log.line({"step": step, "time": last_val - t0, "val_psnr": val["psnr"],
+                              "val_samples_per_ray": val["samples_per_ray"]})
+                if step % tc.checkpoint_every == 0:
+                    p.elapsed = time.perf_counter() - t0
+                    last_saved = _save_or_warn(checkpoint, last_saved, say) or last_saved
+                if on_step is not None:
+                    on_step(step, model)
+                bar.update(min(round(time.perf_counter() - t0), bar.total) - bar.n if by_time else 1)
+        except KeyboardInterrupt:  # SIGINT before the handlers were in place, or in a library caller's thread
+            stopped_by = "SIGINT"
+        finally:
+            bar.close()
+            p.elapsed = time.perf_counter() - t0
+            interrupted = stopped_by in EXIT_CODES
+            save_error: Optional[TrainingError] = None
+            if p.step > 0 and stopped_by != "nonfinite" and (last_saved is None or not last_saved.name.endswith(
+                    f"{p.step:09d}.ckpt")):
+                try:
+                    last_saved = _save_or_warn(checkpoint, last_saved, say, final=True)
+                except TrainingError as e:
+                    save_error, stopped_by = e, "save_failed"
+            # A signal asks for a quick exit: the last validation is skipped (it can take seconds).
+            if p.step > 0 and not interrupted and stopped_by in ("max_steps", "max_time"):
                 val = validator(model)
-                last_val = time.perf_counter()
-                log.scalars(val, step, prefix="val")
-                log.line({"step": step, "time": last_val - t0, "val_psnr": val["psnr"],
-                          "val_samples_per_ray": val["samples_per_ray"]})
-            if step % tc.checkpoint_every == 0:
-                save_checkpoint(run_dir, model, step, train_data.aabb, keep=tc.keep_checkpoints)
-            if on_step is not None:
-                on_step(step, model)
-            bar.update(min(round(time.perf_counter() - t0), bar.total) - bar.n if by_time else 1)
-    except KeyboardInterrupt:
-        if not quiet:
-            print("interrupted: saving the last step")
-    finally:
-        bar.close()
-        train_time = time.perf_counter() - t0
-        if step > 0:
-            path = save_checkpoint(run_dir, model, step, train_data.aabb, keep=tc.keep_checkpoints)
-        val = validator(model) if step > 0 else {}
-        summary = {"steps": step, "train_seconds": train_time, "rays_per_second": rays_seen / max(train_time, 1e-9),
-                   "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
-                   "device": str(device)}
-        log.line({"summary": summary})
-        write_json(run_dir / "train_summary.json", summary)
-        log.close()
-    if not quiet:
-        print(f"trained {step} steps in {train_time:.1f} s; val PSNR {summary['final_val_psnr']:.2f} dB at "
-              f"{summary['final_val_samples_per_ray']:.1f} samples/ray; saved {path}")
+            summary = {"steps": p.step, "train_seconds": p.elapsed,
+                       "rays_per_second": p.rays_seen / max(p.elapsed, 1e-9),
+                       "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
+                       "device": str(device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
+                       "checkpoint": str(last_saved) if last_saved else None}
+            log.line({"summary": summary})
+            write_json(run_dir / "train_summary.json", summary)
+            log.close()
+    if save_error is not None:
+        raise save_error
+    if stopped_by == "nonfinite":
+        raise TrainingError(f"{run_dir}: stopped at step {p.step} after {nonfinite_streak} non-finite losses or "
+                            f"gradients in a row; the last good checkpoint is "
+                            f"{last_saved.name if last_saved else 'none (no step was saved)'}")
+    if interrupted:
+        say(f"{stopped_by}: stopped at step {p.step}; saved {last_saved}. Continue with: "
+            f"ppo-nerf train --resume {run_dir}")
+    elif not quiet:
+        print(f"trained {p.step} steps in {p.elapsed:.1f} s; val PSNR {summary['final_val_psnr']:.2f} dB at "
+              f"{summary['final_val_samples_per_ray']:.1f} samples/ray; saved {last_saved}")
     return summary
+
+
+def _gradients_finite(optimizer: torch.optim.Optimizer) -> bool:
+    """Whether every gradient is finite: one max-abs reduction per tensor (about 5 ms for the
+    2^19-row hash tables on a CPU)."""
+    grads = [q.grad for g in optimizer.param_groups for q in g["params"] if q.grad is not None]
+    if not grads:
+        return True
+    return bool(torch.isfinite(torch.stack([torch.linalg.vector_norm(g, ord=math.inf) for g in grads])).all())
+
+
+def _save_or_warn(checkpoint: Callable[[], Path], last_saved: Optional[Path], say: Callable[[str], None],
+                  final: bool = False) -> Optional[Path]:
+    """Writes a checkpoint; a write that fails (a full disk) keeps the previous one and says so, and
+    on the final save it ends the run with exit code 1."""
+    try:
+        return checkpoint()
+    except OSError as e:
+        kept = f"the previous checkpoint {last_saved} is kept" if last_saved else "no checkpoint was saved before"
+        what = "disk full" if e.errno == errno.ENOSPC else (e.strerror or type(e).__name__)
+        if final:
+            raise TrainingError(f"could not write the last checkpoint ({what}); {kept}") from None
+        say(f"warning: could not write a checkpoint ({what}); {kept}; training goes on")
+        return None
 
 
 class _Window:

@@ -73,6 +73,7 @@ def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[
     mb = max(1, n // cfg.minibatches)
     stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
     count = 0
+    nonfinite = 0
     stop = False
     for _ in range(cfg.epochs):
         perm = torch.randperm(n, device=batch.states.device)
@@ -99,6 +100,9 @@ def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[
             value_loss = 0.5 * torch.mean((values - batch.returns[idx]) ** 2)
             loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_coef * value_loss
             optimizer.zero_grad(set_to_none=True)
+            if not bool(torch.isfinite(loss)):
+                nonfinite += 1  # a NaN reward or state: this minibatch would poison Adam's moments
+                continue
             loss.backward()
             nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
@@ -118,6 +122,7 @@ def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[
         if stop:
             break
     out = {f"ppo/{k}": v / max(count, 1) for k, v in stats.items()}
+    out["ppo/nonfinite_minibatches"] = float(nonfinite)
     with torch.no_grad():
         y, v = batch.returns, batch.old_values
         var_y = torch.var(y)

@@ -27,6 +27,14 @@ class Sampler(torch.nn.Module):
         """Per-training-step hook; returns scalars to log (may be empty)."""
         return {}
 
+    def training_state(self) -> dict:
+        """What resuming needs beyond the state dict (a learning sampler's optimiser, schedules):
+        tensors and plain types only."""
+        return {}
+
+    def load_training_state(self, state: dict) -> None:
+        """Restores what ``training_state`` returned."""
+
 
 def terminate_early(samples: RaySamples, rays: RayBundle, density_fn: Optional[DensityFn], threshold: float,
                     among: Optional[torch.Tensor] = None) -> RaySamples:

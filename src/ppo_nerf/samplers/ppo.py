@@ -240,6 +240,13 @@ class PPOSampler(Sampler):
                                    greedy_spr=float((greedy & allowed).float().sum(1).mean()))
         return samples
 
+    def training_state(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(), "explore_fraction": float(self.explore_fraction)}
+
+    def load_training_state(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.explore_fraction = float(state["explore_fraction"])
+
     # ------------------------------------------------------------------ learning
     def reward_fn(self):
         fn, c = REWARDS[self.cfg.reward], self.cfg

@@ -15,9 +15,9 @@ import webbrowser
 from pathlib import Path
 from typing import Optional
 
+from ppo_nerf.checkpoints import list_checkpoints
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.eval.scene_info import read_scene_info
-from ppo_nerf.pipeline import list_checkpoints
 
 from .export import export_model, export_run, format_summary
 from .server import BundleServer
