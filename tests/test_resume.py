@@ -120,6 +120,7 @@ def test_keep_every_pins_checkpoints(tiny_scene, tmp_path, small_config):
     (["--seed", "3"], "--seed"),
     (["--downscale", "2"], "--downscale"),
     (["--overwrite"], "--overwrite"),
+    (["--data", "/elsewhere"], "not --data"),
 ])
 def test_resume_refuses_another_run(tiny_scene, tmp_path, small_config, capsys, flags, words):
     run = tmp_path / "run"
@@ -142,29 +143,54 @@ def test_resume_of_a_run_without_training_state_says_so(tiny_scene, tmp_path, sm
     assert code == 2 and "no usable checkpoint" in err and "train_state" in err
 
 
-def test_sigterm_from_outside_saves_and_exits_143(tiny_scene, tmp_path):
-    run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "ppo_nerf", "train", "--data", str(tiny_scene), "--preset", "ngp-uniform",
-           "--max-steps", "1000000", "--log2-hashmap-size", "12", "--device", "cpu", "--output", str(run)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+def _start(cmd):
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def _wait_for_log_lines(proc, log: Path, n: int, timeout: float = 180) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not (log.is_file() and len(log.read_text().splitlines()) >= n):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    assert log.is_file(), "training did not start"
+
+
+def _stop(proc, *signals, gap: float = 0.0) -> tuple[str, float]:
+    t = time.monotonic()
     try:
-        deadline = time.monotonic() + 180
-        log = run / "train_log.jsonl"
-        while time.monotonic() < deadline and not (log.is_file() and log.read_text().strip()):
-            assert proc.poll() is None, proc.communicate()
-            time.sleep(0.2)
-        assert log.is_file(), "training did not start"
-        t = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
+        for s in signals:
+            proc.send_signal(s)
+            time.sleep(gap)
         _, err = proc.communicate(timeout=30)
-        took = time.monotonic() - t
     finally:
         if proc.poll() is None:
             proc.kill()
+    return err, time.monotonic() - t
+
+
+def test_sigterm_from_outside_saves_and_exits_143_and_a_second_one_exits_at_once(tiny_scene, tmp_path):
+    run = tmp_path / "run"
+    log = run / "train_log.jsonl"
+    proc = _start([sys.executable, "-m", "ppo_nerf", "train", "--data", str(tiny_scene), "--preset", "ngp-uniform",
+                   "--max-steps", "1000000", "--log2-hashmap-size", "12", "--device", "cpu", "--output", str(run)])
+    _wait_for_log_lines(proc, log, 1)
+    err, took = _stop(proc, signal.SIGTERM)
     assert proc.returncode == 143, err
     assert took < 10, took
     assert "--resume" in err and "SIGTERM" in err
-    state = read_checkpoint(list_checkpoints(run)[-1])
+    first = list_checkpoints(run)[-1]
+    state = read_checkpoint(first)
     assert state["step"] >= 1 and "train_state" in state
     assert json.loads((run / "train_summary.json").read_text())["stopped_by"] == "SIGTERM"
+
+    # Resumed, then two signals in a row: out at once, and the checkpoint of the first session intact.
+    lines = len(log.read_text().splitlines())
+    proc = _start([sys.executable, "-m", "ppo_nerf", "train", "--resume", str(run), "--device", "cpu"])
+    _wait_for_log_lines(proc, log, lines + 1)
+    err, took = _stop(proc, signal.SIGTERM, signal.SIGTERM, gap=0.01)
+    assert proc.returncode == 143, err
+    assert took < 10, took
+    assert read_checkpoint(first)["step"] == state["step"]
+    for path in list_checkpoints(run):  # whatever the second session got to write is complete
+        read_checkpoint(path)

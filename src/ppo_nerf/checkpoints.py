@@ -89,6 +89,9 @@ def save_checkpoint(run_dir: Path, state: dict, step: int, keep: int = 2, keep_e
 
 def prune(run_dir: Path, keep: int, keep_every: int = 0) -> None:
     """Deletes all but the newest ``keep`` checkpoints (and their sidecars), except pinned steps."""
+    # Temporaries of writes that never finished (a second signal exits without cleaning up).
+    for stale in (Path(run_dir) / "checkpoints").glob(".step-*.tmp"):
+        stale.unlink(missing_ok=True)
     if keep <= 0:
         return
     for old in list_checkpoints(run_dir)[:-keep]:
