@@ -215,8 +215,8 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
 
 
 def _gradients_finite(optimizer: torch.optim.Optimizer) -> bool:
-    """Whether every gradient is finite: one max-abs reduction per tensor (about 5 ms for the
-    2^19-row hash tables on a CPU)."""
+    """Whether every gradient is finite: one max-abs reduction per tensor, a single read of the
+    gradients (Adam's step reads them three times)."""
     grads = [q.grad for g in optimizer.param_groups for q in g["params"] if q.grad is not None]
     if not grads:
         return True
