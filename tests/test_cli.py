@@ -83,6 +83,19 @@ def test_bad_camera_flags(capsys, trained_run, tmp_path, c2w, words):
     assert code != 0 and words in one_line_error(err)
 
 
+@pytest.mark.parametrize("c2w, words", [
+    ("1e39 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", "float32"),  # was a finite float64 and an infinite camera
+    (" ".join(["0"] * 16), "singular rotation"),  # was accepted: every ray direction NaN
+], ids=["beyond float32", "singular"])
+def test_parse_c2w_found_by_fuzzing(c2w, words):
+    from ppo_nerf.errors import PPONeRFError
+    from ppo_nerf.eval.render import parse_c2w
+
+    with pytest.raises(PPONeRFError, match=words):
+        parse_c2w(c2w)
+    assert parse_c2w("1 0 0 0, 0 1 0 0, 0 0 1 4, 0 0 0 1")[2, 3] == 4.0
+
+
 def test_render_unknown_suffix(capsys, trained_run, tmp_path):
     code, _, err = run_cli(capsys, "render", "--run", str(trained_run), "--output", str(tmp_path / "x.txt"))
     assert code != 0 and ".txt" in one_line_error(err)

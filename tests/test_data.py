@@ -433,3 +433,78 @@ def test_composite_and_to_uint8_on_numpy_and_torch_alike():
     values = np.array([-0.5, 0.0, 0.5 / 255, 0.499, 1.0, 2.0], dtype=np.float32)
     assert to_uint8(values).tolist() == [0, 0, 1, 127, 255, 255]
     assert to_uint8(torch.from_numpy(values)).tolist() == to_uint8(values).tolist()
+
+
+# ----------------------------------------------------------------------------- found by tests/test_fuzz.py
+
+
+def _edit(root: Path, json_name: str, edit) -> Path:
+    """Applies ``edit(data)`` to a transforms JSON (written back with Python's JSON: NaN, 10**400 kept)."""
+    path = root / json_name
+    data = json.loads(path.read_text())
+    edit(data)
+    path.write_text(json.dumps(data))
+    return root
+
+
+def _set(where: str, key: str, value):
+    """An edit: ``data[key] = value`` (``where`` "top") or ``data["frames"][0][key] = value`` ("frame")."""
+    def edit(data):
+        (data if where == "top" else data["frames"][0])[key] = value
+    return edit
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("file_path", "/", "names no possible image file"),  # was ValueError: PosixPath('/') has an empty name
+    ("file_path", "a" * 300, "File name too long"),  # was OSError: [Errno 36] File name too long
+    ("camera_angle_x", 0, "must be positive"),  # was ZeroDivisionError in focal_from_fov
+    ("camera_angle_x", -0.5, "must be positive"),  # was a negative focal length, a mirrored camera
+    ("camera_angle_x", math.pi, "must be below 3.14159"),  # was a focal length of ~0
+    ("camera_angle_x", 10 ** 400, "must be a number"),  # was OverflowError: int too large to convert to float
+    ("transform_matrix", [[10 ** 400] * 4] * 4, "4x4 matrix of numbers"),  # was OverflowError
+    ("transform_matrix", [[1e39, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "non-finite"),  # was inf in c2w
+    ("transform_matrix", np.zeros((4, 4)).tolist(), "singular rotation"),  # was accepted: NaN ray directions
+], ids=["file_path /", "long file_path", "zero angle", "negative angle", "angle pi", "huge int angle",
+        "huge int matrix", "matrix beyond float32", "singular matrix"])
+def test_fuzz_found_blender(tmp_path, key, value, words):
+    root = _edit(_blender(tmp_path, n=1), "transforms_train.json",
+                 _set("top" if key == "camera_angle_x" else "frame", key, value))
+    msg = _error(root)
+    assert "transforms_train.json" in msg and words in msg, msg
+
+
+@pytest.mark.parametrize("where, key, value, words", [
+    ("top", "fl_x", 0, "'fl_x' must be positive"),  # was fx = 0: infinite ray directions
+    ("frame", "fl_y", -11.0, "frame 0 'fl_y' must be positive"),  # was a mirrored camera
+    ("top", "w", 0, "'w' must be positive"),  # was taken for "no w given"
+    ("top", "h", -6, "'h' must be positive"),  # was a negative scale on fy and cy
+    ("top", "camera_angle_y", 0, "'camera_angle_y' must be positive"),
+    ("top", "aabb_scale", 10 ** 400, "'aabb_scale' must be a number"),  # was OverflowError
+    ("top", "fl_x", 1e39, "intrinsics (fl_x fl_y cx cy, scaled to the images) beyond float32's range"),  # was inf
+    ("frame", "k1", 1e39, "distortion k1 k2 p1 p2 beyond float32's range"),  # was inf
+    ("top", "aabb_scale", 1e39, "scene box (1.5 * aabb_scale) beyond float32's range"),  # was an infinite box
+    ("top", "fl_x", 1e-46, "is 0 in float32"),  # a positive float64 was fx = 0
+], ids=["zero fl_x", "negative fl_y", "zero w", "negative h", "zero angle_y", "huge int aabb_scale",
+        "fl_x beyond float32", "k1 beyond float32", "aabb_scale beyond float32", "fl_x below float32"])
+def test_fuzz_found_instant_ngp(tmp_path, where, key, value, words):
+    root = _edit(_ngp(tmp_path / "ngp", n=2), "transforms.json", _set(where, key, value))
+    msg = _error(root, "all")
+    assert "transforms.json" in msg and words in msg, msg
+
+
+def test_fuzz_found_focal_rounded_to_zero_by_downscale(tmp_path):
+    root = _edit(_ngp(tmp_path / "ngp", n=2), "transforms.json", _set("top", "fl_x", 1e-45))  # float32's least
+    assert float(load_dataset(root, "all").cameras.fx[0]) > 0
+    assert "is 0 in float32" in _error(root, "all", downscale=2)  # was fx = 0 after the downscale
+
+
+def test_fuzz_found_line_breaks_in_file_names(tmp_path):
+    """File names come from the JSON; a line break in one used to break the one-line message."""
+    root = _blender(tmp_path, frames=[{"file_path": "./train/r\n0", "transform_matrix": _pose()}])
+    msg = _error(root)  # the missing-images list
+    assert "r\\n0.png" in msg and "missing" in msg
+    (root / "train").mkdir(exist_ok=True)
+    (root / "train" / "r\x1e0.png").write_bytes(b"not an image")
+    _blender(root, frames=[{"file_path": "./train/r\x1e0.png", "transform_matrix": _pose()}])
+    msg = _error(root)  # the decoder's message
+    assert "r\\x1e0.png" in msg and "undecodable" in msg

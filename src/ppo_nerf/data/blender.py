@@ -1,6 +1,6 @@
 """Blender / NeRF-synthetic format: ``transforms_{train,val,test}.json``.
 
-Each file has ``camera_angle_x`` (horizontal field of view, radians) and ``frames``, each
+Each file has ``camera_angle_x`` (horizontal field of view, radians, in (0, pi)) and ``frames``, each
 with a 4x4 camera-to-world ``transform_matrix`` (OpenGL convention) and a ``file_path``
 relative to the JSON's folder, usually without extension (``./train/r_0`` ->
 ``./train/r_0.png``); a path that already names an existing file is used as is.
@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ppo_nerf.data.cameras import c2w_problem
 from ppo_nerf.errors import DatasetError
 
 BLENDER_AABB = np.array([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]], dtype=np.float32)
@@ -86,14 +87,35 @@ def frame_key(frame: dict, key: str, index: int, json_path: Path):
     return frame[key]
 
 
-def parse_number(value, what: str, json_path: Path) -> float:
+def parse_number(value, what: str, json_path: Path, positive: bool = False, below: float | None = None) -> float:
+    """A finite number; ``positive``: > 0; ``below``: < that bound (a field of view below pi)."""
     try:
         x = float(value)
-    except (TypeError, ValueError):
-        raise DatasetError(f"{json_path}: {what} must be a number, got {value!r}") from None
+    except (TypeError, ValueError, OverflowError):  # OverflowError: a JSON integer beyond float range
+        raise DatasetError(f"{json_path}: {what} must be a number, got {_short(value)}") from None
     if not math.isfinite(x):
-        raise DatasetError(f"{json_path}: {what} is not finite ({value!r})")
+        raise DatasetError(f"{json_path}: {what} is not finite ({_short(value)})")
+    if positive and x <= 0:
+        raise DatasetError(f"{json_path}: {what} must be positive, got {_short(value)}")
+    if below is not None and x >= below:
+        raise DatasetError(f"{json_path}: {what} must be below {below:.6g}, got {_short(value)}")
     return x
+
+
+def to_float32(values, what: str, json_path: Path) -> np.ndarray:
+    """``values`` as a float32 array; DatasetError where one is beyond float32's range (a focal length of
+    1e39 is a finite float64 and an infinite float32)."""
+    with np.errstate(over="ignore"):
+        a = np.asarray(values, dtype=np.float32)
+    if not np.isfinite(a).all():
+        raise DatasetError(f"{json_path}: {what} beyond float32's range")
+    return a
+
+
+def _short(value) -> str:
+    """repr() of a value out of the JSON, cut to 60 characters (a 10**400 has 401 digits)."""
+    r = repr(value)
+    return r if len(r) <= 60 else r[:57] + "..."
 
 
 def parse_matrix(frame: dict, index: int, json_path: Path) -> np.ndarray:
@@ -102,12 +124,13 @@ def parse_matrix(frame: dict, index: int, json_path: Path) -> np.ndarray:
     where = f"frame {index} ({frame.get('file_path', '?')})"
     try:
         a = np.asarray(m, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float range
         raise DatasetError(f"{json_path}: {where}: transform_matrix is not a 4x4 matrix of numbers") from None
     if a.shape != (4, 4):
         raise DatasetError(f"{json_path}: {where}: transform_matrix must be 4x4, got shape {a.shape}")
-    if not np.isfinite(a).all():
-        raise DatasetError(f"{json_path}: {where}: transform_matrix has non-finite values")
+    problem = c2w_problem(a)
+    if problem:
+        raise DatasetError(f"{json_path}: {where}: transform_matrix {problem}")
     return a.astype(np.float32)
 
 
@@ -132,7 +155,11 @@ def parse_frame(frame: dict, index: int, json_path: Path) -> tuple[Path, str, np
     (intrinsics, distortion) are the caller's."""
     fp = frame_key(frame, "file_path", index, json_path)
     c2w = parse_matrix(frame, index, json_path)
-    path = resolve_image(json_path.parent, fp)
+    try:
+        path = resolve_image(json_path.parent, fp)
+    except (OSError, ValueError) as e:  # a name too long for the file system; "/" (no name to add .png to)
+        raise DatasetError(f"{json_path}: frame {index}: file_path {_short(fp)} names no possible image file "
+                           f"({getattr(e, 'strerror', None) or e})") from None
     return path, frame_name(path), c2w
 
 
@@ -141,7 +168,7 @@ def parse_blender(folder: Path, split: str) -> ParsedSplit:
     data = read_json(json_path)
     if "camera_angle_x" not in data:
         raise DatasetError(f"{json_path}: missing key 'camera_angle_x'")
-    angle_x = parse_number(data["camera_angle_x"], "camera_angle_x", json_path)
+    angle_x = parse_number(data["camera_angle_x"], "camera_angle_x", json_path, positive=True, below=math.pi)
     frames = get_frames(data, json_path)
     paths, names, mats = [], [], []
     for i, fr in enumerate(frames):

@@ -12,7 +12,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 @dataclass
@@ -69,6 +72,20 @@ class Cameras:
             width=self.width // factor,
             height=self.height // factor,
         )
+
+
+def c2w_problem(c2w: np.ndarray) -> str | None:
+    """Why a (4, 4) float64 camera-to-world matrix cannot be a camera, or None where it can.
+
+    Values must be finite as float32 (the cameras' dtype: 1e39 passes a float64 check and becomes
+    inf), and the rotation block must have full rank: a singular one maps pixels to zero or parallel
+    ray directions, and their normalisation gives NaN rays rather than an error.
+    """
+    if not (np.abs(c2w) <= FLOAT32_MAX).all():  # NaN fails the comparison too
+        return "has non-finite values (or values beyond float32's range)"
+    if np.linalg.matrix_rank(c2w[:3, :3]) < 3:
+        return "has a singular rotation (upper-left 3x3)"
+    return None
 
 
 def focal_from_fov(width: int, fov_x: float) -> float:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ppo_nerf.data.blender import ParsedSplit, parse_blender
+from ppo_nerf.data.blender import ParsedSplit, parse_blender, to_float32
 from ppo_nerf.data.cameras import Cameras, focal_from_fov
 from ppo_nerf.data.images import composite, downscale_area, read_image
 from ppo_nerf.data.instant_ngp import parse_instant_ngp
@@ -118,7 +118,8 @@ def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int =
         images.append(img)
     width, height = size0[0], size0[1]
 
-    intr = np.array([_resolve_intrinsics(parsed, i, width, height) for i in range(len(images))], dtype=np.float32)
+    intr = to_float32([_resolve_intrinsics(parsed, i, width, height) for i in range(len(images))],
+                      "intrinsics (fl_x fl_y cx cy, scaled to the images)", parsed.json_path)
     cameras = Cameras(
         c2w=torch.from_numpy(parsed.c2w.astype(np.float32)),
         fx=torch.from_numpy(intr[:, 0].copy()),
@@ -129,6 +130,11 @@ def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int =
         height=height,
         distortion=None if parsed.distortion is None else torch.from_numpy(parsed.distortion.copy()),
     ).downscaled(downscale)
+    # the parsers accept positive focal lengths only, but float32 (and the downscale) round 1e-45 to 0
+    zero = torch.nonzero((cameras.fx <= 0) | (cameras.fy <= 0)).flatten().tolist()
+    if zero:
+        raise DatasetError(f"{parsed.json_path}: frame {parsed.names[zero[0]]}: focal length "
+                           f"{float(intr[zero[0], 0]):g} x {float(intr[zero[0], 1]):g} pixels is 0 in float32")
 
     return SceneDataset(
         images=torch.from_numpy(np.stack(images)),

@@ -3,8 +3,9 @@
 Intrinsics ``fl_x fl_y cx cy w h`` sit at the top level or per frame (a frame's own value
 overrides the top level); ``camera_angle_x`` / ``camera_angle_y`` (radians) may replace
 ``fl_x`` / ``fl_y``. A missing ``fl_y`` equals ``fl_x`` (and vice versa); a missing principal
-point is the image centre. Where ``w``/``h`` differ from the image's size, intrinsics are
-scaled to the image. Distortion ``k1 k2 p1 p2`` (OpenCV radial-tangential, missing ones 0),
+point is the image centre. Focal lengths and ``w``/``h`` must be positive, fields of view in
+(0, pi), every value finite in float32. Where ``w``/``h`` differ from the image's size,
+intrinsics are scaled to the image. Distortion ``k1 k2 p1 p2`` (OpenCV radial-tangential, missing ones 0),
 top level or per frame. ``file_path`` is relative to the JSON's folder, with extension
 (JPEG or PNG). Poses are camera-to-world in the OpenGL convention, like Blender's.
 
@@ -19,16 +20,24 @@ gives Blender's [-1.5, 1.5]^3).
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
-from ppo_nerf.data.blender import ParsedSplit, get_frames, parse_frame, parse_number, read_json
+from ppo_nerf.data.blender import ParsedSplit, get_frames, parse_frame, parse_number, read_json, to_float32
 from ppo_nerf.errors import DatasetError
 
 SPLITS = ("train", "val", "test", "all")
 TEST_EVERY = 8
 _DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
+# Range of each key beside finiteness (parse_number's keywords): focal lengths and sizes are positive,
+# fields of view in (0, pi); a zero focal or angle used to divide by zero, a negative one to mirror
+# the image. cx, cy and the distortion coefficients may be any finite number.
+_POSITIVE = {"positive": True}
+_ANGLE = {"positive": True, "below": math.pi}
+_RANGES = {"fl_x": _POSITIVE, "fl_y": _POSITIVE, "w": _POSITIVE, "h": _POSITIVE, "aabb_scale": _POSITIVE,
+           "camera_angle_x": _ANGLE, "camera_angle_y": _ANGLE}
 
 
 def split_indices(n: int, split: str) -> list[int]:
@@ -49,16 +58,13 @@ def parse_instant_ngp(folder: Path, split: str) -> ParsedSplit:
 
     def value(frame: dict, i: int, key: str) -> float | None:
         if key in frame:
-            return parse_number(frame[key], f"frame {i} '{key}'", json_path)
+            return parse_number(frame[key], f"frame {i} '{key}'", json_path, **_RANGES.get(key, {}))
         if key in data:
-            return parse_number(data[key], f"'{key}'", json_path)
+            return parse_number(data[key], f"'{key}'", json_path, **_RANGES.get(key, {}))
         return None
 
     aabb_scale = value({}, -1, "aabb_scale")
-    aabb_scale = 1.0 if aabb_scale is None else aabb_scale
-    if aabb_scale <= 0:
-        raise DatasetError(f"{json_path}: 'aabb_scale' must be positive, got {aabb_scale}")
-    half = 1.5 * aabb_scale
+    half = 1.5 * (1.0 if aabb_scale is None else aabb_scale)
 
     rows = {k: [] for k in ("fl_x", "fl_y", "angle_x", "angle_y", "cx", "cy", "w", "h")}
     paths, names, mats, dists = [], [], [], []
@@ -89,6 +95,6 @@ def parse_instant_ngp(folder: Path, split: str) -> ParsedSplit:
         names=pick(names),
         c2w=np.stack(mats)[keep],
         **{k: pick(v) for k, v in rows.items()},
-        distortion=np.asarray(dists, dtype=np.float32)[keep] if any_distortion else None,
-        aabb=np.array([[-half] * 3, [half] * 3], dtype=np.float32),
+        distortion=to_float32(dists, "distortion k1 k2 p1 p2", json_path)[keep] if any_distortion else None,
+        aabb=to_float32([[-half] * 3, [half] * 3], "the scene box (1.5 * aabb_scale)", json_path),
     )

@@ -7,10 +7,11 @@ import math
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from ppo_nerf.data.cameras import Cameras, camera_rays, focal_from_fov, orbit_cameras
+from ppo_nerf.data.cameras import Cameras, c2w_problem, camera_rays, focal_from_fov, orbit_cameras
 from ppo_nerf.data.images import to_uint8, write_png
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.eval.scene_info import read_scene_info
@@ -50,6 +51,9 @@ def parse_c2w(text: str) -> torch.Tensor:
         raise PPONeRFError(f"--c2w: expected 16 numbers, got {text!r}") from None
     if len(values) != 16 or not all(math.isfinite(v) for v in values):
         raise PPONeRFError(f"--c2w: expected 16 finite numbers (row-major 4x4), got {len(values)}")
+    problem = c2w_problem(np.array(values).reshape(4, 4))  # beyond float32 ("1e39"), or a singular rotation
+    if problem:
+        raise PPONeRFError(f"--c2w: the matrix {problem}")
     return torch.tensor(values, dtype=torch.float32).view(4, 4)
 
 
