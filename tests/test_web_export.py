@@ -168,3 +168,59 @@ def test_modes_follow_the_sampler(name, modes):
     assert sampler["modes"] == modes and sampler["kind"] == modes[0]
     assert ("grid.occupied" in writer.tensors) == (name != "ngp-uniform")
     assert ("policy.0.weight" in writer.tensors) == name.startswith("ppo")
+
+
+# ----------------------------------------------------------------------------- found by tests/test_fuzz.py
+
+
+def _edited(bundle, tmp_path, edit):
+    """A copy of ``bundle`` whose manifest went through ``edit(manifest)``."""
+    b = tmp_path / "b"
+    shutil.copytree(bundle, b)
+    m = json.loads((b / "manifest.json").read_text())
+    edit(m)
+    (b / "manifest.json").write_text(json.dumps(m))
+    return b
+
+
+def _bundle_error(b, mode=None) -> str:
+    with pytest.raises(BundleError) as e:
+        load_bundle(b, mode)
+    msg = str(e.value)
+    assert "\n" not in msg and str(b) in msg, msg
+    return msg
+
+
+def _set_in(path: str, value):
+    def edit(m):
+        *parents, leaf = path.split("/")
+        for k in parents:
+            m = m[k]
+        m[leaf] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, words", [
+    (_set_in("tensors/policy.0.bias/shape", [10 ** 30]), "runs past the end"),  # was OverflowError (np.frombuffer)
+    (_set_in("tensors/policy.0.bias/dtype", "object"), "is not a dtype"),
+    (_set_in("tensors/policy.0.bias/offset", 10 ** 9), "runs past the end of the file"),
+    (_set_in("tensors", []), "'tensors' is not a JSON object"),  # was AttributeError: 'list' has no 'items'
+    (_set_in("tensors/policy.0.bias/shape", [1]), "the manifest's sizes make [128]"),  # was broadcast to 128 biases
+    # the builders' own errors named no file
+    (_set_in("field/density_mlp", ["field.density_mlp.0"]), "manifest.json: the manifest lists 1 layers"),
+    (_set_in("field/grid/n_levels", 10 ** 7), "n_levels 10000000 does not fit the table"),  # was a 10^7-level layout
+    (_set_in("sampler/ppo/hidden_layers", 10 ** 6), "hidden_layers 1000000 does not match"),  # was 10^6 layers built
+    # 2^33 cells (34 GB of opacities, 8.6 GB of bits) were allocated before the sizes were compared
+    (_set_in("sampler/occupancy/resolution", 2 ** 11), "is [32768], the manifest's sizes make [8589934592]"),
+], ids=["huge shape", "object dtype", "offset past the end", "tensors a list", "broadcast bias", "layer count",
+        "many levels", "many layers", "huge grid"])
+def test_bundle_errors_found_by_fuzzing(bundle, tmp_path, edit, words):
+    msg = _bundle_error(_edited(bundle, tmp_path, edit), "ppo")
+    assert words in msg, msg
+
+
+def test_bundle_mode_and_weights_file_errors_name_the_manifest(bundle, tmp_path):
+    assert "manifest.json: sampler 'nerf' is not in this bundle" in _bundle_error(bundle, "nerf")  # named no file
+    b = _edited(bundle, tmp_path, _set_in("weights/file", 5))
+    with pytest.raises(BundleError, match=r"manifest\.json: weights file 5 must be a plain file name"):
+        read_manifest(b)  # was TypeError: expected str, bytes or os.PathLike object, not int

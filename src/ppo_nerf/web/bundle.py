@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Optional
 
@@ -25,6 +26,9 @@ from ppo_nerf.samplers.ppo import PPOSampler, PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
 
 from .export import FORMAT, FORMAT_VERSION
+
+TENSOR_DTYPES = ("float16", "uint8")
+"""The dtypes export writes and the viewer reads."""
 
 
 class BundleError(PPONeRFError):
@@ -52,7 +56,7 @@ def read_manifest(bundle: Path) -> dict:
         missing = ["weights.file/bytes/sha256"]
     if missing:
         raise BundleError(f"{path}: incomplete manifest, no {', '.join(missing)}")
-    if Path(w["file"]).name != w["file"]:
+    if not isinstance(w["file"], str) or Path(w["file"]).name != w["file"]:
         raise BundleError(f"{path}: weights file {w['file']!r} must be a plain file name in the bundle")
     return manifest
 
@@ -86,15 +90,40 @@ def read_tensors(bundle: Path, manifest: dict, verify: bool = True) -> dict[str,
         raise BundleError(f"{path}: {len(blob)} bytes, the manifest says {manifest['weights']['bytes']} (truncated?)")
     if verify and hashlib.sha256(blob).hexdigest() != manifest["weights"]["sha256"]:
         raise BundleError(f"{path}: SHA-256 does not match the manifest (corrupt or from another export)")
-    out = {}
-    for name, t in manifest["tensors"].items():
-        arr = np.frombuffer(blob, dtype=np.dtype(t["dtype"]), count=int(np.prod(t["shape"])), offset=t["offset"])
-        out[name] = arr.reshape(t["shape"])
-    return out
+    if not isinstance(manifest["tensors"], dict):
+        raise BundleError(f"{Path(bundle) / 'manifest.json'}: 'tensors' is not a JSON object")
+    return {name: _tensor(blob, name, t, path) for name, t in manifest["tensors"].items()}
+
+
+def _is_count(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
+def _tensor(blob: bytes, name: str, t, path: Path) -> np.ndarray:
+    """One tensor where its manifest entry places it in ``blob``; checked first, since numpy's own
+    errors for a bad entry range from ValueError to OverflowError (a shape of 10**30)."""
+    shape = t.get("shape") if isinstance(t, dict) else None
+    if not (isinstance(t, dict) and t.get("dtype") in TENSOR_DTYPES and isinstance(shape, list)
+            and all(_is_count(n) for n in shape) and _is_count(t.get("offset"))):
+        raise BundleError(f"{path}: the manifest's entry for tensor {name!r} is not a dtype "
+                          f"({' or '.join(TENSOR_DTYPES)}), a shape and an offset")
+    dtype, count = np.dtype(t["dtype"]), math.prod(shape)
+    if t["offset"] + count * dtype.itemsize > len(blob):
+        raise BundleError(f"{path}: tensor {name!r} ({t['dtype']} {shape} at byte {t['offset']}) runs past the "
+                          f"end of the file ({len(blob)} bytes)")
+    return np.frombuffer(blob, dtype=dtype, count=count, offset=t["offset"]).reshape(shape)
 
 
 def _f32(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(a.astype(np.float32))
+
+
+def _copy(dst: torch.Tensor, src: torch.Tensor, name: str) -> None:
+    """``dst.copy_(src)`` without broadcasting: a tensor of another shape than the manifest's sizes make
+    is a manifest that does not describe weights.bin."""
+    if dst.shape != src.shape:
+        raise BundleError(f"tensor {name!r} is {list(src.shape)}, the manifest's sizes make {list(dst.shape)}")
+    dst.copy_(src)
 
 
 def _load_linear(seq: torch.nn.Sequential, names: list[str], tensors: dict) -> None:
@@ -102,16 +131,16 @@ def _load_linear(seq: torch.nn.Sequential, names: list[str], tensors: dict) -> N
     if len(linears) != len(names):
         raise BundleError(f"the manifest lists {len(names)} layers, the model has {len(linears)}")
     for lin, name in zip(linears, names):
-        lin.weight.copy_(_f32(tensors[f"{name}.weight"]))
-        lin.bias.copy_(_f32(tensors[f"{name}.bias"]))
+        _copy(lin.weight, _f32(tensors[f"{name}.weight"]), f"{name}.weight")
+        _copy(lin.bias, _f32(tensors[f"{name}.bias"]), f"{name}.bias")
 
 
 def _load_grid(grid: OccupancyGridSampler, occ: dict, tensors: dict) -> None:
     n = occ["resolution"] ** 3
     bits = np.unpackbits(tensors[occ["occupied"]], bitorder="little")[:n].astype(bool)
-    grid.binary.copy_(torch.from_numpy(bits))
+    _copy(grid.binary, torch.from_numpy(bits), occ["occupied"])
     if occ.get("alpha"):
-        grid.occs.copy_(_f32(tensors[occ["alpha"]]) / 255.0)
+        _copy(grid.occs, _f32(tensors[occ["alpha"]]) / 255.0, occ["alpha"])
     else:
         grid.occs.copy_(torch.from_numpy(bits.astype(np.float32)))
 
@@ -119,6 +148,9 @@ def _load_grid(grid: OccupancyGridSampler, occ: dict, tensors: dict) -> None:
 def build_field(manifest: dict, tensors: dict) -> NGPField:
     f = manifest["field"]
     g = f["grid"]
+    # the layout loops over the levels: their number is bounded by the table's rows (one at least each)
+    if not (_is_count(g["n_levels"]) and g["n_levels"] <= len(tensors[g["table"]])):
+        raise BundleError(f"field.grid.n_levels {g['n_levels']!r} does not fit the table {g['table']!r}")
     grid_cfg = HashGridConfig(n_levels=g["n_levels"], n_features_per_level=g["n_features_per_level"],
                               log2_hashmap_size=g["log2_hashmap_size"], base_resolution=g["base_resolution"],
                               max_resolution=g["max_resolution"])
@@ -126,7 +158,7 @@ def build_field(manifest: dict, tensors: dict) -> NGPField:
                          sh_degree=f["sh_degree"], density_bias=f["density_bias"])
     field = NGPField(cfg, torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32))
     with torch.no_grad():
-        field.encoding.params.copy_(_f32(tensors[g["table"]]))
+        _copy(field.encoding.params, _f32(tensors[g["table"]]), g["table"])
         _load_linear(field.density_mlp, f["density_mlp"], tensors)
         _load_linear(field.color_mlp, f["color_mlp"], tensors)
     return field
@@ -148,6 +180,9 @@ def build_sampler(manifest: dict, tensors: dict, mode: str):
             _load_grid(grid, occ, tensors)
             return grid
         p = s["ppo"]
+        if not (_is_count(p["hidden_layers"]) and p["hidden_layers"] < len(p["policy"])):  # mlp() loops over them
+            raise BundleError(f"sampler.ppo.hidden_layers {p['hidden_layers']!r} does not match the policy's "
+                              f"{len(p['policy'])} layers")
         cfg = PPOSamplerConfig(n_bins=n_bins, pos_freqs=p["pos_freqs"], dir_freqs=p["dir_freqs"],
                                occupancy_state=p["occupancy_state"], occupancy_gate=p["occupancy_gate"],
                                hidden_dim=p["hidden_dim"], hidden_layers=p["hidden_layers"], threshold=p["threshold"],
@@ -163,11 +198,20 @@ def load_bundle(bundle: Path, mode: Optional[str] = None, device: torch.device =
     """Manifest and an eval-mode NGPModel with the bundle's (dequantised) weights and the sampler ``mode``
     (default: the bundle's own kind)."""
     manifest = read_manifest(bundle)
+    where = Path(bundle) / "manifest.json"
     try:
-        tensors = read_tensors(bundle, manifest, verify)
-        model = NGPModel(build_field(manifest, tensors), build_sampler(manifest, tensors, mode or manifest["sampler"]["kind"]))
+        tensors = read_tensors(bundle, manifest, verify)  # its own errors name weights.bin
+        mode = mode or manifest["sampler"]["kind"]
+        try:
+            # A dry run on the meta device first: every size the manifest gives is checked against the
+            # tensors (_copy) before memory is allocated, so a corrupt manifest cannot ask for terabytes.
+            with torch.device("meta"):
+                NGPModel(build_field(manifest, tensors), build_sampler(manifest, tensors, mode))
+            model = NGPModel(build_field(manifest, tensors), build_sampler(manifest, tensors, mode))
+        except BundleError as e:  # the builders' (a layer count, a mode not in the bundle) name no file
+            raise BundleError(f"{where}: {e}") from None
     except BundleError:
         raise
-    except (KeyError, ValueError, TypeError, RuntimeError) as e:
-        raise BundleError(f"{Path(bundle) / 'manifest.json'}: inconsistent with weights.bin ({type(e).__name__}: {e})") from None
+    except (KeyError, IndexError, ValueError, TypeError, RuntimeError, OverflowError) as e:
+        raise BundleError(f"{where}: inconsistent with weights.bin ({type(e).__name__}: {e})") from None
     return manifest, model.to(device).eval()
