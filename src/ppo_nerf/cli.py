@@ -87,7 +87,8 @@ def cmd_train(args) -> int:
 def cmd_export(args) -> int:
     from ppo_nerf.web.export import export_run, format_summary
 
-    print(format_summary(export_run(Path(args.run), Path(args.output), early_termination=args.early_termination)))
+    print(format_summary(export_run(Path(args.run), Path(args.output), early_termination=args.early_termination,
+                                    precision=args.precision, include_source=args.include_source)))
     return 0
 
 
@@ -245,6 +246,11 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--output", required=True, help="bundle folder to write (new, empty or an older bundle)")
     s.add_argument("--early-termination", type=float, default=1e-4,
                    help="the viewer stops a ray when its transmittance falls below this (0: never)")
+    s.add_argument("--precision", choices=("q8", "f16"), default="q8",
+                   help="q8 (default): 8-bit hash table with per-level scales, a third of the bytes; "
+                        "f16: every weight float16, exact")
+    s.add_argument("--include-source", action="store_true",
+                   help="write the run's local path into manifest.json (off: method, checkpoint name and step only)")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("view", help="serve a web bundle (or a run, exported first) and print its URL")

@@ -1,7 +1,8 @@
 """Read a web bundle back into the project's PyTorch renderer (the reference the viewer must match).
 
 ``load_bundle(path, mode)`` rebuilds an ``NGPModel`` from manifest.json + weights.bin: the float16
-weights, the uint8 grid opacities and the occupancy bitfield, exactly as the viewer uploads them,
+weights (int8 ones decoded to float16 by ``web.quantize.dequantize``, the rule loader.js follows), the
+uint8 grid opacities and the occupancy bitfield, exactly as the viewer uploads them,
 with the sampler of the requested mode and the bundle's early termination. Rendering that model
 with ``eval.render.render_view`` is what the browser's frame is compared against.
 """
@@ -25,6 +26,7 @@ from ppo_nerf.samplers.ppo import PPOSampler, PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
 
 from .export import FORMAT, FORMAT_VERSION
+from .quantize import SCHEME, dequantize
 
 
 class BundleError(PPONeRFError):
@@ -43,9 +45,13 @@ def read_manifest(bundle: Path) -> dict:
         raise BundleError(f"{path}: cannot be read ({e})") from None
     if not isinstance(manifest, dict):
         raise BundleError(f"{path}: not a JSON object")
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+    version = manifest.get("format_version")
+    if manifest.get("format") == FORMAT and version != FORMAT_VERSION:
+        raise BundleError(f"{path}: a {FORMAT} bundle of format version {version!r}, this version reads "
+                          f"v{FORMAT_VERSION}: re-export it with `ppo-nerf export --run RUN --output {Path(bundle)}`")
+    if manifest.get("format") != FORMAT:
         raise BundleError(f"{path}: not a {FORMAT} v{FORMAT_VERSION} manifest "
-                          f"(format {manifest.get('format')!r}, version {manifest.get('format_version')!r})")
+                          f"(format {manifest.get('format')!r}, version {version!r})")
     missing = [k for k in ("scene", "camera", "field", "sampler", "tensors", "weights") if k not in manifest]
     w = manifest.get("weights")
     if not missing and not (isinstance(w, dict) and all(k in w for k in ("file", "bytes", "sha256"))):
@@ -75,6 +81,7 @@ def check_bundle(bundle: Path) -> dict:
 
 
 def read_tensors(bundle: Path, manifest: dict, verify: bool = True) -> dict[str, np.ndarray]:
+    """Every tensor as stored (int8, float16, float32, uint8 views of weights.bin)."""
     path = Path(bundle) / manifest["weights"]["file"]
     try:
         blob = path.read_bytes()
@@ -90,6 +97,19 @@ def read_tensors(bundle: Path, manifest: dict, verify: bool = True) -> dict[str,
     for name, t in manifest["tensors"].items():
         arr = np.frombuffer(blob, dtype=np.dtype(t["dtype"]), count=int(np.prod(t["shape"])), offset=t["offset"])
         out[name] = arr.reshape(t["shape"])
+    return out
+
+
+def decode_tensors(manifest: dict, tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The stored tensors with every quantized one replaced by its float16 decode (what the viewer uploads)."""
+    out = dict(tensors)
+    for name, t in manifest["tensors"].items():
+        qz = t.get("quantization")
+        if qz is None:
+            continue
+        if qz.get("scheme") != SCHEME:
+            raise BundleError(f"tensor {name}: quantization scheme {qz.get('scheme')!r} is not {SCHEME!r}")
+        out[name] = dequantize(tensors[name], tensors[qz["scale"]], int(qz["block_rows"]))
     return out
 
 
@@ -164,7 +184,7 @@ def load_bundle(bundle: Path, mode: Optional[str] = None, device: torch.device =
     (default: the bundle's own kind)."""
     manifest = read_manifest(bundle)
     try:
-        tensors = read_tensors(bundle, manifest, verify)
+        tensors = decode_tensors(manifest, read_tensors(bundle, manifest, verify))
         model = NGPModel(build_field(manifest, tensors), build_sampler(manifest, tensors, mode or manifest["sampler"]["kind"]))
     except BundleError:
         raise

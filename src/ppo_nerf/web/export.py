@@ -3,7 +3,9 @@
 BUNDLE/
   manifest.json   format version, scene box, background, default camera, field and sampler
                   hyperparameters, every tensor's dtype/shape/byte offset, SHA-256 of weights.bin
-  weights.bin     the tensors back to back (float16 weights; uint8 occupancy bitfield and opacities)
+  weights.bin     the tensors back to back: the hash table as int8 with per-level scales (``--precision
+                  q8``, the default; web/quantize.py) or float16 (``f16``), float16 MLP and policy
+                  weights, the uint8 occupancy bitfield and opacities
   index.html, *.js, style.css   the WebGL2 viewer (plain ES modules, no build step)
 
 Tensors keep PyTorch's layout (a Linear's weight is (out, in)); the viewer repacks them for its
@@ -33,8 +35,17 @@ from ppo_nerf.pipeline import load_run
 from ppo_nerf.samplers.occupancy import OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
 
+from .quantize import DECODE, SCHEME, level_scales, quantize
+
 FORMAT = "ppo-nerf-web"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: int8 tensors with scales (``quantization`` in a tensor's entry), no local path unless asked for."""
+PRECISIONS = ("q8", "f16")
+"""q8: int8 hash table with one scale per level (stored per block of rows), float16 MLPs and policy;
+f16: every weight float16 (what the exactness tests compare)."""
+DEFAULT_PRECISION = "q8"
+HASH_BLOCK_ROWS = 1024
+"""Rows of the hash table per stored scale (a level's scale repeated over its blocks)."""
 STATIC_DIR = Path(__file__).parent / "static"
 ALIGN = 64
 """Byte alignment of every tensor in weights.bin (typed-array views need at least 2)."""
@@ -60,6 +71,8 @@ class ExportSummary:
     """Samplers the viewer offers for this bundle, preferred first."""
     step: int
     """Training step of the exported checkpoint."""
+    precision: str = DEFAULT_PRECISION
+    """q8 or f16 (``PRECISIONS``)."""
 
 
 class _Writer:
@@ -70,19 +83,26 @@ class _Writer:
         self.size = 0
         self.tensors: dict[str, dict] = {}
 
-    def add(self, name: str, array: np.ndarray) -> None:
+    def add(self, name: str, array: np.ndarray, **extra) -> None:
         pad = (-self.size) % ALIGN
         if pad:
             self.chunks.append(b"\0" * pad)
             self.size += pad
         data = np.ascontiguousarray(array).tobytes()
         self.tensors[name] = {"dtype": str(array.dtype), "shape": list(array.shape), "offset": self.size,
-                              "nbytes": len(data)}
+                              "nbytes": len(data), **extra}
         self.chunks.append(data)
         self.size += len(data)
 
     def add_f16(self, name: str, t: torch.Tensor) -> None:
         self.add(name, t.detach().cpu().to(torch.float16).numpy())
+
+    def add_q8(self, name: str, x: np.ndarray, scales: np.ndarray, block_rows: int) -> None:
+        """int8 ``name`` and its float32 scales ``name.scale``, decoded as web/quantize.py says."""
+        scale = f"{name}.scale"
+        self.add(name, quantize(x, scales, block_rows), quantization={
+            "scheme": SCHEME, "scale": scale, "block_rows": block_rows, "bits": 8, "decode": DECODE})
+        self.add(scale, scales.astype(np.float32))
 
     def blob(self) -> bytes:
         return b"".join(self.chunks)
@@ -118,13 +138,21 @@ def _grid_entry(grid: OccupancyGridSampler, w: _Writer, with_alpha: bool) -> dic
             "occupied_fraction": float(grid.binary.float().mean())}
 
 
-def build_bundle_tensors(model: NGPModel, early_termination: float) -> tuple[dict, dict, _Writer]:
+def build_bundle_tensors(model: NGPModel, early_termination: float,
+                         precision: str = DEFAULT_PRECISION) -> tuple[dict, dict, _Writer]:
     """The manifest's `field` and `sampler` sections and the tensors they name."""
+    if precision not in PRECISIONS:
+        raise PPONeRFError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     field = model.field
     fc = field.cfg
     lay = field.encoding.layout
     w = _Writer()
-    w.add_f16("field.encoding.params", field.encoding.params)  # (n_rows, F)
+    if precision == "q8":  # (n_rows, F)
+        table = field.encoding.params.detach().cpu().float().numpy()
+        w.add_q8("field.encoding.params", table, level_scales(table, lay.offsets, lay.sizes, HASH_BLOCK_ROWS),
+                 HASH_BLOCK_ROWS)
+    else:
+        w.add_f16("field.encoding.params", field.encoding.params)
     density = _linear_layers(field.density_mlp, "field.density_mlp", w)
     color = _linear_layers(field.color_mlp, "field.color_mlp", w)
     field_section = {
@@ -186,24 +214,25 @@ def _camera_section(info: dict) -> dict:
 def _group_bytes(tensors: dict) -> dict:
     parts = {"hash_table": 0, "mlps": 0, "policy": 0, "occupancy": 0}
     for name, t in tensors.items():
-        key = ("hash_table" if name == "field.encoding.params" else "mlps" if name.startswith("field.")
+        key = ("hash_table" if name.startswith("field.encoding.params") else "mlps" if name.startswith("field.")
                else "policy" if name.startswith("policy.") else "occupancy")
         parts[key] += t["nbytes"]
     return parts
 
 
-def _is_bundle_manifest(path: Path) -> bool:
+def bundle_manifest(path: Path) -> Optional[dict]:
+    """The JSON at ``path`` where it is a bundle's manifest (any format version), else None."""
     try:
         m = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return False
-    return isinstance(m, dict) and m.get("format") == FORMAT
+        return None
+    return m if isinstance(m, dict) and m.get("format") == FORMAT else None
 
 
 def _check_output(output: Path) -> None:
     if output.exists() and not output.is_dir():
         raise PPONeRFError(f"{output}: exists and is not a folder")
-    if output.is_dir() and any(output.iterdir()) and not _is_bundle_manifest(output / "manifest.json"):
+    if output.is_dir() and any(output.iterdir()) and bundle_manifest(output / "manifest.json") is None:
         raise PPONeRFError(f"{output}: folder is not empty and is not a {FORMAT} bundle; refusing to write a "
                            f"bundle over other files (pick an empty or new --output)")
 
@@ -220,18 +249,20 @@ def copy_viewer(output: Path) -> None:
 
 
 def export_model(model: NGPModel, info: dict, background, output: Path, step: int, source: dict,
-                 early_termination: float = DEFAULT_EARLY_TERMINATION, live: bool = False) -> ExportSummary:
-    """Write a bundle for an in-memory model (``train --view`` re-exports this way while training)."""
+                 early_termination: float = DEFAULT_EARLY_TERMINATION, live: bool = False,
+                 precision: str = DEFAULT_PRECISION) -> ExportSummary:
+    """Write a bundle for an in-memory model (``train --view`` re-exports this way while training).
+    ``source`` is published as is: put no local path in it unless the user asked for one."""
     output = Path(output)
     _check_output(output)
     output.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
-        field_section, sampler_section, writer = build_bundle_tensors(model, early_termination)
+        field_section, sampler_section, writer = build_bundle_tensors(model, early_termination, precision)
     blob = writer.blob()
     digest = hashlib.sha256(blob).hexdigest()
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "created_by": f"ppo-nerf {__version__}",
-        "source": {**source, "step": int(step)}, "live": bool(live),
+        "precision": precision, "source": {**source, "step": int(step)}, "live": bool(live),
         "scene": {"aabb": [list(map(float, r)) for r in info["aabb"]], "near": 0.0,
                   "far": "exit from the box", "ray_segment": "slab test against aabb, near clamped at 0",
                   "background": [float(c) for c in background]},
@@ -246,12 +277,15 @@ def export_model(model: NGPModel, info: dict, background, output: Path, step: in
     total = sum(p.stat().st_size for p in output.iterdir() if p.is_file() and not p.name.startswith("."))
     return ExportSummary(bundle=str(output), total_bytes=total, weights_bytes=len(blob),
                          weights_gzip_bytes=len(gzip.compress(blob, 6)) if not live else -1,
-                         parts=_group_bytes(writer.tensors), modes=sampler_section["modes"], step=int(step))
+                         parts=_group_bytes(writer.tensors), modes=sampler_section["modes"], step=int(step),
+                         precision=precision)
 
 
 def export_run(run_dir: Path, output: Path, early_termination: float = DEFAULT_EARLY_TERMINATION,
-               checkpoint: Optional[Path] = None) -> ExportSummary:
-    """Export the run's latest (or the given) checkpoint to a web bundle."""
+               checkpoint: Optional[Path] = None, precision: str = DEFAULT_PRECISION,
+               include_source: bool = False) -> ExportSummary:
+    """Export the run's latest (or the given) checkpoint to a web bundle. The manifest names the method and
+    the checkpoint file; the run's local path only with ``include_source``."""
     if not (0.0 <= early_termination < 1.0) or math.isnan(early_termination):
         raise PPONeRFError(f"--early-termination must be in [0, 1), got {early_termination}")
     cfg, model, step, path = load_run(Path(run_dir), torch.device("cpu"), checkpoint)
@@ -259,13 +293,16 @@ def export_run(run_dir: Path, output: Path, early_termination: float = DEFAULT_E
         raise PPONeRFError(f"{run_dir}: only hash-grid runs export to the web (ngp-uniform, ngp-occ, ppo-nerf); "
                            f"this run's field is {cfg.model.field_type!r}")
     info = read_scene_info(Path(run_dir))
-    source = {"run": str(run_dir), "method": cfg.method, "checkpoint": path.name}
-    return export_model(model, info, cfg.background, Path(output), step, source, early_termination)
+    source = {"method": cfg.method, "checkpoint": path.name}
+    if include_source:
+        source["run"] = str(Path(run_dir).resolve())
+    return export_model(model, info, cfg.background, Path(output), step, source, early_termination,
+                        precision=precision)
 
 
 def format_summary(s: ExportSummary) -> str:
     mb = lambda n: f"{n / 2**20:.2f} MiB"  # noqa: E731
     parts = ", ".join(f"{k} {mb(v)}" for k, v in s.parts.items() if v)
     gz = f", {mb(s.weights_gzip_bytes)} gzipped" if s.weights_gzip_bytes >= 0 else ""
-    return (f"exported step {s.step} to {s.bundle}: {mb(s.total_bytes)} in all; weights.bin {mb(s.weights_bytes)}"
+    return (f"exported step {s.step} ({s.precision}) to {s.bundle}: {mb(s.total_bytes)} in all; weights.bin {mb(s.weights_bytes)}"
             f"{gz} ({parts}); viewer modes: {', '.join(s.modes)}")

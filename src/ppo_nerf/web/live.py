@@ -19,7 +19,7 @@ from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.pipeline import list_checkpoints
 
-from .export import export_model, export_run, format_summary
+from .export import FORMAT_VERSION, bundle_manifest, export_model, export_run, format_summary
 from .server import BundleServer
 
 
@@ -49,12 +49,14 @@ def check_host(host: str) -> None:
 
 
 def bundle_for_run(run_dir: Path, quiet: bool = False) -> Path:
-    """RUN/bundle, (re-)exported where it is missing or older than the run's latest checkpoint."""
+    """RUN/bundle, (re-)exported where it is missing, of an older format or older than the run's latest
+    checkpoint."""
     run_dir = Path(run_dir)
     bundle = run_dir / "bundle"
     ckpts = list_checkpoints(run_dir)
     manifest = bundle / "manifest.json"
-    if not ckpts or not manifest.is_file() or manifest.stat().st_mtime < ckpts[-1].stat().st_mtime:
+    current = (bundle_manifest(manifest) or {}).get("format_version") == FORMAT_VERSION
+    if not ckpts or not current or manifest.stat().st_mtime < ckpts[-1].stat().st_mtime:
         summary = export_run(run_dir, bundle)
         if not quiet:
             print(format_summary(summary))
@@ -95,8 +97,10 @@ class LivePreview:
 
     def export(self, step: int, model, live: bool = True) -> None:
         t = time.perf_counter()
-        source = {"run": str(self.run_dir), "method": self.cfg.method, "checkpoint": None}
-        export_model(model, read_scene_info(self.run_dir), self.cfg.background, self.bundle, step, source, live=live)
+        source = {"method": self.cfg.method, "checkpoint": None}
+        # float16 while training: a quarter of the q8 export's time, and the page is on this machine
+        export_model(model, read_scene_info(self.run_dir), self.cfg.background, self.bundle, step, source, live=live,
+                     precision="f16")
         self.export_seconds += time.perf_counter() - t
 
     def __call__(self, step: int, model) -> None:

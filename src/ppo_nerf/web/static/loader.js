@@ -1,9 +1,11 @@
-// Loading a bundle: manifest.json, then weights.bin with progress, checked against the manifest.
+// Loading a bundle: manifest.json, then weights.bin with progress, checked against the manifest; int8
+// tensors decoded to float16 by the rule of src/ppo_nerf/web/quantize.py, bit for bit.
 
 import { ViewerError } from "./gl.js";
 
 export const FORMAT = "ppo-nerf-web";
-export const FORMAT_VERSION = 1;
+export const FORMAT_VERSION = 2;
+export const QUANT_SCHEME = "int8-block";
 
 export async function fetchManifest(base = "") {
   let res;
@@ -19,7 +21,10 @@ export async function fetchManifest(base = "") {
   } catch (e) {
     throw new ViewerError(`manifest.json: not valid JSON (${e.message})`);
   }
-  if (m.format !== FORMAT || m.format_version !== FORMAT_VERSION) {
+  if (m.format === FORMAT && m.format_version !== FORMAT_VERSION) {
+    throw new ViewerError(`manifest.json: a ${FORMAT} bundle of format version ${m.format_version}, this viewer reads v${FORMAT_VERSION}: re-export it with ppo-nerf export`);
+  }
+  if (m.format !== FORMAT) {
     throw new ViewerError(`manifest.json: format ${m.format} v${m.format_version}, this viewer reads ${FORMAT} v${FORMAT_VERSION}`);
   }
   return m;
@@ -69,11 +74,51 @@ const HALF_TABLE = (() => {
   return t;
 })();
 
+const F32 = new Float32Array(1);
+const U32 = new Uint32Array(F32.buffer);
+
+/** Round to nearest, ties to even, of y >= 0 (exact: every y here is a float32 times a power of two). */
+function roundHalfEven(y) {
+  const f = Math.floor(y);
+  const d = y - f;
+  return d > 0.5 || (d === 0.5 && f % 2 === 1) ? f + 1 : f;
+}
+
+/** The float16 bits of a float32 value, rounded to nearest even (as numpy's astype(float16)). */
+export function halfBits(v) {
+  F32[0] = v;
+  const x = U32[0];
+  const sign = (x >>> 16) & 0x8000;
+  const a = Math.abs(F32[0]);
+  if (Number.isNaN(a)) return sign | 0x7e00;
+  if (a < 2 ** -14) return sign | roundHalfEven(a * 2 ** 24); // subnormal; 1024 is the smallest normal's bits
+  let e = ((x >>> 23) & 0xff) - 127;
+  let m = roundHalfEven((a / 2 ** e - 1) * 1024);
+  if (m === 1024) { e += 1; m = 0; }
+  return e > 15 ? sign | 0x7c00 : sign | ((e + 15) << 10) | m;
+}
+
+/** float16(float32(q) * scale[row / blockRows]) as half-float bits: per block, a table of its 256 values. */
+export function dequantize(q, scales, rowLength, blockRows) {
+  const out = new Uint16Array(q.length);
+  const lut = new Uint16Array(256);
+  const perBlock = rowLength * blockRows;
+  if (scales.length * perBlock < q.length) throw new ViewerError(`${scales.length} scales do not cover ${q.length} values`);
+  for (let b = 0, i = 0; i < q.length; b++) {
+    const s = scales[b];
+    for (let k = -128; k < 128; k++) lut[k + 128] = halfBits(Math.fround(k * s));
+    const end = Math.min(i + perBlock, q.length);
+    for (; i < end; i++) out[i] = lut[q[i] + 128];
+  }
+  return out;
+}
+
 /** Typed views of the bundle's tensors. */
 export class Tensors {
   constructor(manifest, buffer) {
     this.meta = manifest.tensors;
     this.buffer = buffer;
+    this.decoded = new Map();
   }
 
   has(name) { return name in this.meta; }
@@ -84,17 +129,31 @@ export class Tensors {
     return t;
   }
 
-  /** The raw view: Uint16Array of half floats, or Uint8Array. */
+  /** The stored view: Uint16Array of half floats (an int8 tensor decoded to them), Uint8Array or Float32Array. */
   raw(name) {
     const t = this.info(name);
     const n = t.shape.reduce((a, b) => a * b, 1);
     if (t.dtype === "float16") return new Uint16Array(this.buffer, t.offset, n);
     if (t.dtype === "uint8") return new Uint8Array(this.buffer, t.offset, n);
+    if (t.dtype === "float32") return new Float32Array(this.buffer, t.offset, n);
+    if (t.dtype === "int8" && t.quantization) return this.dequantized(name, t, n);
     throw new ViewerError(`tensor ${name}: unsupported dtype ${t.dtype}`);
+  }
+
+  dequantized(name, t, n) {
+    if (!this.decoded.has(name)) {
+      const qz = t.quantization;
+      if (qz.scheme !== QUANT_SCHEME) throw new ViewerError(`tensor ${name}: quantization ${qz.scheme} is not ${QUANT_SCHEME}`);
+      const scales = this.raw(qz.scale);
+      const rowLength = t.shape.slice(1).reduce((a, b) => a * b, 1);
+      this.decoded.set(name, dequantize(new Int8Array(this.buffer, t.offset, n), scales, rowLength, qz.block_rows));
+    }
+    return this.decoded.get(name);
   }
 
   /** Float32Array (exact decode of float16). */
   float(name) {
+    if (this.info(name).dtype === "float32") return Float32Array.from(this.raw(name));
     const h = this.raw(name);
     const out = new Float32Array(h.length);
     for (let i = 0; i < h.length; i++) out[i] = HALF_TABLE[h[i]];
