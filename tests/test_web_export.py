@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import os
 import shutil
 
 import numpy as np
@@ -13,20 +14,46 @@ from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import single_camera
 from ppo_nerf.eval.render import render_view
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.web.bundle import BundleError, load_bundle, read_manifest
-from ppo_nerf.web.export import ALIGN, export_run, pack_bits
+from ppo_nerf.web.bundle import BundleError, check_bundle, load_bundle, read_manifest
+from ppo_nerf.web.export import ALIGN, FORMAT_VERSION, HASH_BLOCK_ROWS, export_run, pack_bits
+from ppo_nerf.web.quantize import block_scales, dequantize, level_scales, quantize
+
+Q8_MIN_PSNR = 80.0
+"""q8 bundle vs the run's float32 model, ppo mode, on the tiny run: measured 104.7-105.0 dB (f16: 104.9-105.2).
+This 60-step field leans on its MLP biases, so a wrong decode costs less than on lego: a table 10 % off in
+scale renders at 66 dB, one shifted by a row at 57 dB, a zero table at 46 dB; 80 dB fails all three."""
 
 
 @pytest.fixture(scope="module")
 def bundle(tiny_ppo_run, tmp_path_factory):
+    """The default export: q8."""
     out = tmp_path_factory.mktemp("bundle") / "b"
     export_run(tiny_ppo_run, out)
     return out
 
 
-def test_manifest_contract(bundle):
+@pytest.fixture(scope="module")
+def bundle_f16(tiny_ppo_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bundle") / "f16"
+    export_run(tiny_ppo_run, out, precision="f16")
+    return out
+
+
+def strings(obj):
+    """Every string value in a JSON document."""
+    if isinstance(obj, str):
+        yield obj
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from strings(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from strings(v)
+
+
+def test_manifest_contract(bundle, tiny_ppo_run):
     m = read_manifest(bundle)
-    assert m["format"] == "ppo-nerf-web" and m["format_version"] == 1
+    assert m["format"] == "ppo-nerf-web" and m["format_version"] == FORMAT_VERSION == 2 and m["precision"] == "q8"
     for key in ("scene", "camera", "field", "sampler", "tensors", "weights"):
         assert key in m
     assert len(m["camera"]["c2w"]) == 16 and m["camera"]["fov_x"] > 0
@@ -37,15 +64,79 @@ def test_manifest_contract(bundle):
     spans = sorted((t["offset"], t["offset"] + t["nbytes"]) for t in m["tensors"].values())
     for (a0, a1), (b0, _) in zip(spans, spans[1:]):
         assert a1 <= b0, "tensors overlap"
+    table = "field.encoding.params"
     for name, t in m["tensors"].items():
         assert t["offset"] % ALIGN == 0
         assert t["nbytes"] == int(np.prod(t["shape"])) * np.dtype(t["dtype"]).itemsize
-        assert t["dtype"] == ("uint8" if name.startswith("grid.") else "float16")
+        want = {table: "int8", f"{table}.scale": "float32"}.get(name, "uint8" if name.startswith("grid.") else "float16")
+        assert t["dtype"] == want, name
+        assert ("quantization" in t) == (name == table)
+    n_rows = m["field"]["grid"]["n_rows"]
+    assert m["tensors"][table]["shape"] == [n_rows, 2]
+    assert m["tensors"][table]["quantization"] == {
+        "scheme": "int8-block", "scale": f"{table}.scale", "block_rows": HASH_BLOCK_ROWS, "bits": 8,
+        "decode": "float16(float32(q) * scale[row // block_rows]), round to nearest even"}
+    assert m["tensors"][f"{table}.scale"]["shape"] == [-(-n_rows // HASH_BLOCK_ROWS)]
     r = m["sampler"]["occupancy"]["resolution"]
     assert m["tensors"]["grid.occupied"]["shape"] == [r ** 3 // 8]
-    assert m["tensors"]["field.encoding.params"]["shape"] == [m["field"]["grid"]["n_rows"], 2]
     for f in ("index.html", "main.js", "renderer.js", "shaders.js", "camera.js", "gl.js", "loader.js", "style.css"):
         assert (bundle / f).is_file(), f
+    # no local path: method, checkpoint file name and step only
+    assert m["source"] == {"method": "ppo-nerf", "checkpoint": m["source"]["checkpoint"], "step": 60}
+    assert "/" not in m["source"]["checkpoint"]
+    for v in strings(m):
+        assert not os.path.isabs(v) and str(tiny_ppo_run.parent) not in v and os.path.expanduser("~") not in v, v
+
+
+def test_quantizer_and_its_reference_decode():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-1e-4, 1e-4, (300, 2)), rng.laplace(0, 0.05, (700, 2))]).astype(np.float32)
+    x[500, 1] = -0.9  # one large value sets the second level's step
+    offsets, sizes = (0, 300), (300, 700)
+    s = level_scales(x, offsets, sizes, 128)
+    assert s.dtype == np.float32 and s.shape == (8,)
+    assert s[0] == np.float32(np.abs(x[:300]).max() / 127) and s[3] == np.float32(0.9 / 127)  # block 2 straddles
+    assert np.all(s[3:] == s[3])
+    q = quantize(x, s, 128)
+    assert q.dtype == np.int8 and np.abs(q).max() == 127 and q[500, 1] == -127
+    deq = dequantize(q, s, 128)
+    assert deq.dtype == np.float16
+    step = np.repeat(s, 128)[:1000, None]
+    assert np.all(np.abs(deq.astype(np.float64) - x) <= 0.5 * step + 2.0 ** -11 * np.abs(x) + 1e-7)
+    # a level of untrained +-1e-4 rows, quantized with the step of the level beside it, is all zeros
+    s_big = np.full(8, 0.9 / 127, np.float32)
+    assert not quantize(x[:300], s_big, 128).any()
+    # the reference rule, element by element
+    i, j = 777, 1
+    assert deq[i, j] == np.float16(np.float32(q[i, j]) * s[i // 128])
+    assert quantize(np.zeros((4, 3)), np.zeros(1, np.float32), 4).tolist() == [[0] * 3] * 4  # zero scale
+    assert np.array_equal(block_scales(x, 1000), [np.float32(0.9 / 127)])
+    with pytest.raises(ValueError, match="do not cover"):
+        dequantize(q, s[:2], 128)
+
+
+def test_q8_decode_equals_the_reference(bundle, tiny_ppo_run):
+    """load_bundle's table is float16(float32(q) * scale) of weights.bin's bytes, computed here on its own."""
+    m = read_manifest(bundle)
+    blob = (bundle / "weights.bin").read_bytes()
+    t, ts = m["tensors"]["field.encoding.params"], m["tensors"]["field.encoding.params.scale"]
+    q = np.frombuffer(blob, np.int8, t["nbytes"], t["offset"]).reshape(t["shape"])
+    scales = np.frombuffer(blob, "<f4", ts["nbytes"] // 4, ts["offset"])
+    B = t["quantization"]["block_rows"]
+    ref = np.empty(q.shape, np.float16)
+    for b, sc in enumerate(scales):
+        ref[b * B:(b + 1) * B] = (q[b * B:(b + 1) * B].astype(np.float32) * np.float32(sc)).astype(np.float16)
+    _, bm = load_bundle(bundle)
+    assert torch.equal(bm.field.encoding.params, torch.from_numpy(ref.astype(np.float32)))
+    # and it is the run's table to within half a step, plus float16's rounding
+    _, model, _, _ = load_run(tiny_ppo_run, torch.device("cpu"))
+    x = model.field.encoding.params.detach()
+    err = (x - bm.field.encoding.params).abs()
+    step = torch.from_numpy(np.repeat(scales, B)[: q.shape[0]].copy())[:, None]
+    assert bool((err <= 0.5 * step + 2.0 ** -11 * x.abs() + 1e-7).all())
+    # every other weight is float16, as in the f16 bundle
+    assert torch.equal(bm.field.color_mlp[0].weight, model.field.color_mlp[0].weight.half().float())
+    assert torch.equal(bm.sampler.actor[0].weight, model.sampler.actor[0].weight.half().float())
 
 
 def test_bitfield_order():
@@ -54,18 +145,21 @@ def test_bitfield_order():
     assert pack_bits(bits).tolist() == [1, 2]  # cell c is bit c & 7 of byte c >> 3
 
 
-def test_bundle_renders_like_the_run(tiny_ppo_run, bundle):
-    """float16 weights and uint8 grid opacities barely change the image; early termination only drops samples."""
+@pytest.mark.parametrize("precision, min_psnr", [("f16", 40.0), ("q8", Q8_MIN_PSNR)])
+def test_bundle_renders_like_the_run(tiny_ppo_run, bundle, bundle_f16, precision, min_psnr):
+    """float16 weights and uint8 grid opacities barely change the image, nor does the 8-bit table; early
+    termination only drops samples."""
+    b = bundle if precision == "q8" else bundle_f16
     _, model, _, _ = load_run(tiny_ppo_run, torch.device("cpu"))
-    m = read_manifest(bundle)
+    m = read_manifest(b)
     cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 24, 20, m["camera"]["fov_x"])
     bg = torch.ones(3)
     ref = render_view(model, cam, 0, model.field.aabb, bg)
     for mode in ("ppo", "occupancy", "uniform"):
-        _, bm = load_bundle(bundle, mode)
+        _, bm = load_bundle(b, mode)
         out = render_view(bm, cam, 0, bm.field.aabb, bg)
         if mode == "ppo":
-            assert float(psnr(out["rgb"], ref["rgb"])) > 40.0
+            assert float(psnr(out["rgb"], ref["rgb"])) > min_psnr
             assert out["samples_per_ray"].float().mean() <= ref["samples_per_ray"].float().mean() + 1e-6
         if mode == "uniform":
             assert int(out["samples_per_ray"].max()) == m["sampler"]["n_bins"]
@@ -75,6 +169,11 @@ def test_reexport_over_a_bundle_and_refuse_other_folders(tiny_ppo_run, tmp_path)
     out = tmp_path / "b"
     export_run(tiny_ppo_run, out)
     export_run(tiny_ppo_run, out)  # a bundle folder may be overwritten
+    m = json.loads((out / "manifest.json").read_text())
+    m["format_version"] = 1
+    (out / "manifest.json").write_text(json.dumps(m))
+    export_run(tiny_ppo_run, out)  # so may an older bundle
+    assert read_manifest(out)["format_version"] == FORMAT_VERSION
     other = tmp_path / "notes"
     other.mkdir()
     (other / "mine.txt").write_text("keep me")
@@ -98,9 +197,9 @@ def test_corrupt_bundles_name_the_file(bundle, tmp_path):
     with pytest.raises(BundleError, match="truncated"):
         load_bundle(b)
     m = json.loads((b / "manifest.json").read_text())
-    m["format_version"] = 99
+    m["format"] = "other"
     (b / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(BundleError, match="manifest.json: not a ppo-nerf-web v1"):
+    with pytest.raises(BundleError, match="manifest.json: not a ppo-nerf-web v2 manifest"):
         load_bundle(b)
     (b / "manifest.json").write_text("{broken")
     with pytest.raises(BundleError, match="malformed JSON"):
@@ -108,7 +207,7 @@ def test_corrupt_bundles_name_the_file(bundle, tmp_path):
     (b / "manifest.json").write_text("[1]")
     with pytest.raises(BundleError, match="not a JSON object"):
         load_bundle(b)
-    (b / "manifest.json").write_text('{"format": "ppo-nerf-web", "format_version": 1}')
+    (b / "manifest.json").write_text('{"format": "ppo-nerf-web", "format_version": 2}')
     with pytest.raises(BundleError, match="incomplete manifest"):
         load_bundle(b)
     with pytest.raises(BundleError, match="sampler 'ppo' is not in this bundle"):
@@ -118,10 +217,40 @@ def test_corrupt_bundles_name_the_file(bundle, tmp_path):
         build_sampler(m, {}, "ppo")
 
 
+def test_v1_bundle_gets_a_one_line_message(bundle_f16, tmp_path, capsys):
+    b = tmp_path / "old"
+    shutil.copytree(bundle_f16, b)
+    m = json.loads((b / "manifest.json").read_text())
+    m["format_version"] = 1
+    m["source"]["run"] = "/somewhere/run"
+    (b / "manifest.json").write_text(json.dumps(m))
+    for read in (read_manifest, check_bundle, load_bundle):
+        with pytest.raises(BundleError) as e:
+            read(b)
+        msg = str(e.value)
+        assert msg.startswith(f"{b / 'manifest.json'}: a ppo-nerf-web bundle of format version 1") and "\n" not in msg
+        assert "this version reads v2: re-export it with `ppo-nerf export" in msg
+    assert main(["view", "--bundle", str(b)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "format version 1" in err and "re-export" in err and len(err.splitlines()) == 1
+
+
 def test_cli_export_and_errors(tiny_ppo_run, tmp_path, capsys):
     assert main(["export", "--run", str(tiny_ppo_run), "--output", str(tmp_path / "b")]) == 0
     out = capsys.readouterr().out
     assert "MiB in all" in out and "weights.bin" in out and "viewer modes: ppo, occupancy, uniform" in out
+    assert "(q8)" in out and "gzipped" in out
+    m = read_manifest(tmp_path / "b")
+    assert m["precision"] == "q8" and "run" not in m["source"]
+    assert main(["export", "--run", str(tiny_ppo_run), "--output", str(tmp_path / "b"), "--precision", "f16",
+                 "--include-source"]) == 0
+    assert "(f16)" in capsys.readouterr().out
+    m = read_manifest(tmp_path / "b")
+    assert m["precision"] == "f16" and m["tensors"]["field.encoding.params"]["dtype"] == "float16"
+    assert m["source"]["run"] == str(tiny_ppo_run.resolve()) and "field.encoding.params.scale" not in m["tensors"]
+    with pytest.raises(SystemExit):
+        main(["export", "--run", str(tiny_ppo_run), "--output", str(tmp_path / "c"), "--precision", "q4"])
+    assert "invalid choice: 'q4'" in capsys.readouterr().err
     assert main(["export", "--run", str(tmp_path / "nope"), "--output", str(tmp_path / "c")]) == 2
     assert "run folder not found" in capsys.readouterr().err
     assert main(["view", "--bundle", str(tmp_path / "nope")]) == 2
@@ -142,6 +271,11 @@ def test_bundle_for_run_reexports_when_stale(tiny_ppo_run, tmp_path):
     first = (b / "manifest.json").stat().st_mtime_ns
     bundle_for_run(run, quiet=True)  # up to date: not written again
     assert (b / "manifest.json").stat().st_mtime_ns == first
+    m = json.loads((b / "manifest.json").read_text())
+    m["format_version"] = 1
+    (b / "manifest.json").write_text(json.dumps(m))
+    bundle_for_run(run, quiet=True)  # an older format: exported again
+    assert read_manifest(b)["format_version"] == FORMAT_VERSION
 
 
 def test_train_view_serves_a_live_bundle(tiny_scene, tmp_path, capsys):
@@ -152,6 +286,7 @@ def test_train_view_serves_a_live_bundle(tiny_scene, tmp_path, capsys):
     assert "live viewer: http://127.0.0.1:" in out and "live viewer stopped" in out
     m = read_manifest(run / "live-bundle")
     assert m["live"] is False and m["source"]["step"] == 20  # the last export comes from the saved checkpoint
+    assert "run" not in m["source"] and m["precision"] == "q8"
     assert m["sampler"]["modes"] == ["occupancy", "uniform"]
 
 

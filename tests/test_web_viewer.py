@@ -3,7 +3,9 @@
 Skipped with the reason where Playwright or Chromium is missing (.ci/run installs both).
 """
 
+import hashlib
 import io
+import json
 import shutil
 
 import imageio.v2 as imageio
@@ -14,7 +16,7 @@ import torch
 from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import single_camera
 from ppo_nerf.eval.render import render_view
-from ppo_nerf.web.bundle import load_bundle, read_manifest
+from ppo_nerf.web.bundle import decode_tensors, load_bundle, read_manifest, read_tensors
 from ppo_nerf.web.export import export_run
 from ppo_nerf.web.headless import browser_unavailable_reason, camera_hash, launch_another, open_browser, open_viewer
 from ppo_nerf.web.server import BundleServer
@@ -24,16 +26,33 @@ pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no headless browser
 TIMEOUT = 240.0
 
 
+MIN_PSNR = 35.0
+
+
 @pytest.fixture(scope="module")
 def bundle(tiny_ppo_run, tmp_path_factory):
+    """The default export: q8."""
     out = tmp_path_factory.mktemp("web") / "bundle"
     export_run(tiny_ppo_run, out)
     return out
 
 
 @pytest.fixture(scope="module")
+def bundle_f16(tiny_ppo_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("web") / "bundle-f16"
+    export_run(tiny_ppo_run, out, precision="f16")
+    return out
+
+
+@pytest.fixture(scope="module")
 def server(bundle):
     with BundleServer(bundle, port=0) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def server_f16(bundle_f16):
+    with BundleServer(bundle_f16, port=0) as srv:
         yield srv
 
 
@@ -50,9 +69,12 @@ def torch_render(bundle, mode, c2w, w, h, fov):
     return (out["rgb"].numpy() * 255 + 0.5).astype(np.uint8), float(out["samples_per_ray"].float().mean())
 
 
-@pytest.mark.parametrize("mode, policy", [("ppo", "uniform"), ("ppo", "texture"), ("occupancy", "auto"),
-                                          ("uniform", "auto")])
-def test_browser_frame_matches_pytorch(bundle, server, browser, mode, policy, tmp_path):
+@pytest.mark.parametrize("precision, mode, policy", [
+    ("q8", "ppo", "uniform"), ("q8", "ppo", "texture"), ("q8", "occupancy", "auto"), ("q8", "uniform", "auto"),
+    ("f16", "ppo", "uniform"), ("f16", "uniform", "auto")])
+def test_browser_frame_matches_pytorch(request, precision, browser, mode, policy, tmp_path):
+    suffix = "_f16" if precision == "f16" else ""
+    bundle, server = request.getfixturevalue(f"bundle{suffix}"), request.getfixturevalue(f"server{suffix}")
     m = read_manifest(bundle)
     c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
     w, h = 40, 30  # not square: a swapped axis would show
@@ -68,9 +90,35 @@ def test_browser_frame_matches_pytorch(bundle, server, browser, mode, policy, tm
     assert img.shape[:2] == (h, w)
     ref, ref_spp = torch_render(bundle, mode, c2w, w, h, fov)
     value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref / 255.0)))
-    assert value >= 35.0, f"{mode}: browser vs PyTorch PSNR {value:.2f} dB"
+    print(f"{precision} {mode} {policy}: browser vs PyTorch {value:.2f} dB, samples/px {state['samplesPerPixel']:.3f} "
+          f"vs {ref_spp:.3f}")
+    assert value >= MIN_PSNR, f"{precision} {mode}: browser vs PyTorch PSNR {value:.2f} dB"
     assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
     assert ref_spp > 0
+
+
+def test_loader_decodes_like_pytorch(bundle, server, browser):
+    """loader.js turns the int8 table into the very float16 bits web.bundle gives PyTorch (and the MLPs too)."""
+    m = read_manifest(bundle)
+    tensors = decode_tensors(m, read_tensors(bundle, m))
+    names = ["field.encoding.params", "field.color_mlp.0.weight", "policy.0.weight"]
+    want = {n: hashlib.sha256(np.ascontiguousarray(tensors[n]).tobytes()).hexdigest() for n in names}
+    page = browser.new_page()
+    try:
+        page.goto(server.url + "manifest.json")  # any page of the bundle's origin can import the loader
+        got = page.evaluate("""async (names) => {
+            const { fetchManifest, fetchWeights, Tensors } = await import("./loader.js");
+            const m = await fetchManifest();
+            const t = new Tensors(m, await fetchWeights(m));
+            const hex = async (a) => Array.from(new Uint8Array(await crypto.subtle.digest("SHA-256", a)),
+                                                (b) => b.toString(16).padStart(2, "0")).join("");
+            const out = {};
+            for (const n of names) out[n] = await hex(t.raw(n));
+            return out;
+        }""", names)
+    finally:
+        page.close()
+    assert m["tensors"][names[0]]["dtype"] == "int8" and got == want
 
 
 def test_overlay_heatmap_and_controls(bundle, server, browser, tmp_path):
@@ -121,6 +169,17 @@ def assert_broken_copy_reported(bundle, browser, tmp_path, breaks, message):
             assert page.page.is_visible("#error")
         finally:
             page.page.close()
+
+
+def test_v1_bundle_is_reported(bundle, browser, tmp_path):
+    def make_v1(b):
+        m = json.loads((b / "manifest.json").read_text())
+        m["format_version"] = 1
+        (b / "manifest.json").write_text(json.dumps(m))
+
+    assert_broken_copy_reported(bundle, browser, tmp_path, make_v1,
+                                r"manifest.json: a ppo-nerf-web bundle of format version 1, this viewer reads v2: "
+                                r"re-export it with ppo-nerf export")
 
 
 def test_corrupt_weights_are_reported(bundle, browser, tmp_path):

@@ -211,12 +211,19 @@ def _camera_section(info: dict) -> dict:
     }
 
 
+PARTS = ("hash_table", "mlps", "policy", "occupancy")
+
+
+def tensor_part(name: str) -> str:
+    """Which of ``PARTS`` a tensor belongs to (a scale goes with the tensor it scales)."""
+    return ("hash_table" if name.startswith("field.encoding.params") else "mlps" if name.startswith("field.")
+            else "policy" if name.startswith("policy.") else "occupancy")
+
+
 def _group_bytes(tensors: dict) -> dict:
-    parts = {"hash_table": 0, "mlps": 0, "policy": 0, "occupancy": 0}
+    parts = dict.fromkeys(PARTS, 0)
     for name, t in tensors.items():
-        key = ("hash_table" if name.startswith("field.encoding.params") else "mlps" if name.startswith("field.")
-               else "policy" if name.startswith("policy.") else "occupancy")
-        parts[key] += t["nbytes"]
+        parts[tensor_part(name)] += t["nbytes"]
     return parts
 
 
