@@ -1,7 +1,8 @@
 """Read a web bundle back into the project's PyTorch renderer (the reference the viewer must match).
 
 ``load_bundle(path, mode)`` rebuilds an ``NGPModel`` from manifest.json + weights.bin: the float16
-weights, the uint8 grid opacities and the occupancy bitfield, exactly as the viewer uploads them,
+weights (int8 ones decoded to float16 by ``web.quantize.dequantize``, the rule loader.js follows), the
+uint8 grid opacities and the occupancy bitfield, exactly as the viewer uploads them,
 with the sampler of the requested mode and the bundle's early termination. Rendering that model
 with ``eval.render.render_view`` is what the browser's frame is compared against.
 """
@@ -26,9 +27,10 @@ from ppo_nerf.samplers.ppo import PPOSampler, PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
 
 from .export import FORMAT, FORMAT_VERSION
+from .quantize import SCHEME, dequantize
 
-TENSOR_DTYPES = ("float16", "uint8")
-"""The dtypes export writes and the viewer reads."""
+TENSOR_DTYPES = ("float16", "float32", "int8", "uint8")
+"""The dtypes export writes and the viewer reads (int8 with float32 block scales: ``quantize``)."""
 
 
 class BundleError(PPONeRFError):
@@ -47,9 +49,13 @@ def read_manifest(bundle: Path) -> dict:
         raise BundleError(f"{path}: cannot be read ({e})") from None
     if not isinstance(manifest, dict):
         raise BundleError(f"{path}: not a JSON object")
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+    version = manifest.get("format_version")
+    if manifest.get("format") == FORMAT and version != FORMAT_VERSION:
+        raise BundleError(f"{path}: a {FORMAT} bundle of format version {version!r}, this version reads "
+                          f"v{FORMAT_VERSION}: re-export it with `ppo-nerf export --run RUN --output {Path(bundle)}`")
+    if manifest.get("format") != FORMAT:
         raise BundleError(f"{path}: not a {FORMAT} v{FORMAT_VERSION} manifest "
-                          f"(format {manifest.get('format')!r}, version {manifest.get('format_version')!r})")
+                          f"(format {manifest.get('format')!r}, version {version!r})")
     missing = [k for k in ("scene", "camera", "field", "sampler", "tensors", "weights") if k not in manifest]
     w = manifest.get("weights")
     if not missing and not (isinstance(w, dict) and all(k in w for k in ("file", "bytes", "sha256"))):
@@ -79,6 +85,7 @@ def check_bundle(bundle: Path) -> dict:
 
 
 def read_tensors(bundle: Path, manifest: dict, verify: bool = True) -> dict[str, np.ndarray]:
+    """Every tensor as stored (int8, float16, float32, uint8 views of weights.bin)."""
     path = Path(bundle) / manifest["weights"]["file"]
     try:
         blob = path.read_bytes()
@@ -112,6 +119,22 @@ def _tensor(blob: bytes, name: str, t, path: Path) -> np.ndarray:
         raise BundleError(f"{path}: tensor {name!r} ({t['dtype']} {shape} at byte {t['offset']}) runs past the "
                           f"end of the file ({len(blob)} bytes)")
     return np.frombuffer(blob, dtype=dtype, count=count, offset=t["offset"]).reshape(shape)
+
+
+def decode_tensors(manifest: dict, tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The stored tensors with every quantized one replaced by its float16 decode (what the viewer uploads)."""
+    out = dict(tensors)
+    for name, t in manifest["tensors"].items():
+        qz = t.get("quantization") if isinstance(t, dict) else None
+        if qz is None:
+            continue
+        if not isinstance(qz, dict) or qz.get("scheme") != SCHEME:
+            raise BundleError(f"tensor {name}: quantization {qz!r} is not the {SCHEME!r} scheme")
+        scale, rows = qz.get("scale"), qz.get("block_rows")
+        if scale not in tensors or not (_is_count(rows) and rows > 0) or tensors[name].dtype != np.int8:
+            raise BundleError(f"tensor {name}: its quantization names no scale tensor, block size or int8 data")
+        out[name] = dequantize(tensors[name], tensors[scale], rows)
+    return out
 
 
 def _f32(a: np.ndarray) -> torch.Tensor:
@@ -200,7 +223,7 @@ def load_bundle(bundle: Path, mode: Optional[str] = None, device: torch.device =
     manifest = read_manifest(bundle)
     where = Path(bundle) / "manifest.json"
     try:
-        tensors = read_tensors(bundle, manifest, verify)  # its own errors name weights.bin
+        tensors = decode_tensors(manifest, read_tensors(bundle, manifest, verify))  # its own errors name weights.bin
         mode = mode or manifest["sampler"]["kind"]
         try:
             # A dry run on the meta device first: every size the manifest gives is checked against the
