@@ -1,22 +1,27 @@
-"""Frame time of the WebGL2 viewer in headless Chromium, per sampler, in one browser session.
+"""The WebGL2 viewer in headless Chromium, one bundle, one browser session, medians:
 
-    python benchmarks/browser_frame_time.py --run RUN [--size 100] [--frames 3] [--rounds 3] [--uniform-frames 2]
+    python benchmarks/browser_frame_time.py --run RUN [--size 400] [--budget 33] [--output JSON] [--gpu]
 
-Exports RUN to a bundle (or takes --bundle), serves it on loopback, opens the viewer at the bundle's
-default camera at SIZE x SIZE and times each sampler with ``ppoNerf.benchmark`` (each frame: all
-passes plus a one-pixel read-back that waits for the GPU; one warm-up frame first), in rounds that
-alternate the samplers; the median over all of a sampler's frames is reported. Also renders the
-same camera with the PyTorch reference of the bundle and reports PSNR and samples per pixel of the two,
-and the shader cost per pixel (texture fetches, multiply-adds) with what 800x800 at 60 fps would need.
-Writes JSON (--output) and prints a markdown table.
+- bundle bytes, raw and gzipped (-6, what a compressing static host sends), per file and in all;
+- time to first frame: navigation -> first frame on screen and -> `ready`, for the exact camera (one
+  full-resolution frame) and for the free view (a reduced-resolution preview first);
+- steady full-resolution frame time at SIZE x SIZE per sampler (``ppoNerf.benchmark``: every tile of a frame,
+  then a one-pixel read-back that waits for the GPU), in rounds that alternate the samplers (uniform: first
+  round only), with PSNR and samples per pixel against the PyTorch renderer of the same bundle;
+- the policy once per 2x2 / 4x4 block (--blocks): frame time and PSNR against PyTorch's per-pixel policy;
+- interactive frame time during a scripted drag in the free view at SIZE x SIZE: each frame drawn while the
+  camera moves (GPU timer queries where Chromium has them), which should stay within 1.5x the budget.
+
+--gpu runs Chromium on the GPU (hardware ANGLE, benchmarks/gpu_browser_protocol.sh) instead of SwiftShader;
+the JSON says which renderer took each number. Writes JSON (--output) and prints markdown tables.
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import io
 import json
-import math
 import os
 import platform
 import statistics
@@ -28,47 +33,26 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ppo_nerf.eval.metrics import psnr
-from ppo_nerf.eval.render import render_view, single_camera
-from ppo_nerf.web.bundle import load_bundle, read_manifest
-from ppo_nerf.web.export import export_run, format_summary
-from ppo_nerf.web.headless import camera_hash, open_browser, open_viewer
-from ppo_nerf.web.server import BundleServer
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from shader_cost import at_800x800_60fps, field_cost, pixel_cost, policy_cost  # noqa: E402
+
+from ppo_nerf.eval.metrics import psnr  # noqa: E402
+from ppo_nerf.eval.render import render_view, single_camera  # noqa: E402
+from ppo_nerf.web.bundle import load_bundle, read_manifest  # noqa: E402
+from ppo_nerf.web.export import export_run  # noqa: E402
+from ppo_nerf.web.headless import camera_hash, chromium_path, open_browser, open_viewer  # noqa: E402
+from ppo_nerf.web.server import BundleServer  # noqa: E402
+
+STATE = "() => { const s = {...ppoNerf}; delete s.viewer; return JSON.parse(JSON.stringify(s)); }"
 
 
-def field_cost(m: dict) -> dict:
-    """Per field evaluation: hash-table texel fetches and multiply-adds of the two MLPs."""
-    t = m["tensors"]
-    macs = sum(int(np.prod(t[f"{n}.weight"]["shape"])) for n in m["field"]["density_mlp"] + m["field"]["color_mlp"])
-    return {"fetches": 8 * m["field"]["grid"]["n_levels"], "macs": macs}
-
-
-def policy_cost(m: dict) -> dict:
-    """Per pixel: the actor MLP without the origin columns (folded on the CPU), its weight reads (vec4
-    loads from uniform blocks, or texel fetches where the GPU's blocks are too small) and the grid fetches."""
-    p = m["sampler"]["ppo"]
-    n_pos = 3 * (1 + 2 * p["pos_freqs"])
-    macs, tiles = 0, 0
-    for i, n in enumerate(p["policy"]):
-        out, inp = m["tensors"][f"{n}.weight"]["shape"]
-        inp -= n_pos if i == 0 else 0
-        macs += out * inp
-        tiles += math.ceil(out / 4) * math.ceil(inp / 4)
-    return {"macs": macs, "weight_reads": 4 * tiles, "fetches": m["sampler"]["n_bins"]}
-
-
-def pixel_cost(m: dict, mode: str, spp: float) -> dict:
-    f = field_cost(m)
-    k = m["sampler"]["n_bins"]
-    fetches, macs, weight_reads = spp * f["fetches"], spp * f["macs"], 0
-    if mode == "occupancy":
-        fetches += k
-    if mode == "ppo":
-        p = policy_cost(m)
-        fetches += p["fetches"]
-        macs += p["macs"]
-        weight_reads = p["weight_reads"]
-    return {"fetches": fetches, "macs": macs, "policy_weight_reads": weight_reads}
+def bundle_bytes(bundle: Path) -> dict:
+    files = {}
+    for f in sorted(bundle.iterdir()):
+        if f.is_file():
+            data = f.read_bytes()
+            files[f.name] = {"raw": len(data), "gzip": len(gzip.compress(data, 6))}
+    return {"files": files, "raw": sum(v["raw"] for v in files.values()), "gzip": sum(v["gzip"] for v in files.values())}
 
 
 def chromium_version(path: str) -> str:
@@ -78,101 +62,182 @@ def chromium_version(path: str) -> str:
         return "unknown"
 
 
+def median(xs):
+    return statistics.median(xs) if xs else None
+
+
+class Reference:
+    """PyTorch renders of the bundle's default camera, one per sampler mode, made once."""
+
+    def __init__(self, bundle: Path, m: dict, n: int):
+        self.bundle, self.m, self.n, self.cache = bundle, m, n, {}
+
+    def __call__(self, mode: str):
+        if mode not in self.cache:
+            _, model = load_bundle(self.bundle, mode)
+            cam = single_camera(torch.tensor(self.m["camera"]["c2w"]).view(4, 4), self.n, self.n, self.m["camera"]["fov_x"])
+            out = render_view(model, cam, 0, model.field.aabb, torch.tensor(self.m["scene"]["background"]))
+            self.cache[mode] = ((out["rgb"].numpy() * 255 + 0.5).astype(np.uint8),
+                                float(out["samples_per_ray"].float().mean()))
+        return self.cache[mode]
+
+
+def compare(page, ref, mode: str) -> dict:
+    import imageio.v2 as imageio
+
+    img = imageio.imread(io.BytesIO(page.snapshot_png()))[..., :3]
+    want, spp = ref(mode)
+    return {"psnr_vs_pytorch": float(psnr(torch.from_numpy(img / 255.0), torch.from_numpy(want / 255.0))),
+            "pytorch_samples_per_pixel": spp}
+
+
+def steady(page, m, ref, samplers, args) -> list[dict]:
+    # Rounds alternate the samplers so that a drift of the (shared, noisy) machine hits them alike.
+    frames_ms: dict[str, list] = {s: [] for s in samplers}
+    spp: dict[str, float] = {}
+    for rnd in range(args.rounds):
+        for s in samplers:
+            if s == "uniform" and rnd > 0:
+                continue
+            r = page.benchmark(args.uniform_frames if s == "uniform" else args.frames, s, timeout_s=7200)
+            frames_ms[s] += r["framesMs"]
+            spp[s] = r["samplesPerPixel"]
+            print(f"round {rnd + 1}: {s:10s} median {r['medianMs']:9.1f} ms, {r['samplesPerPixel']:.2f} samples/px", flush=True)
+    results = []
+    for s in samplers:
+        if s != "uniform":
+            page.benchmark(1, s, timeout_s=7200)  # leave this sampler's frame for the snapshot
+        else:
+            page.page.evaluate("(s) => ppoNerf.viewer.setSampler(s)", s)  # nothing to redraw: compare the last frame
+        cost = pixel_cost(m, s, spp[s])
+        results.append({"sampler": s, "frames": len(frames_ms[s]), "median_ms": median(frames_ms[s]),
+                        "frames_ms": frames_ms[s], "samples_per_pixel": spp[s], **compare(page, ref, s),
+                        "fetches_per_pixel": cost["fetches"], "macs_per_pixel": cost["macs"],
+                        "policy_weight_reads_per_pixel": cost["policy_weight_reads"],
+                        "at_800x800_60fps": at_800x800_60fps(cost)})
+    return results
+
+
+def blocks(page, ref, variants, args) -> list[dict]:
+    """The policy per block, alternating with the per-pixel policy in each round."""
+    out = {v: {"frames_ms": []} for v in [(1, 0)] + variants}
+    for rnd in range(args.rounds):
+        for b, d in out:
+            page.page.evaluate("([b, d]) => ppoNerf.viewer.setPolicyBlock(b, d)", [b, d])
+            r = page.benchmark(args.frames, "ppo", timeout_s=7200)
+            out[(b, d)]["frames_ms"] += r["framesMs"]
+            out[(b, d)]["samples_per_pixel"] = r["samplesPerPixel"]
+            if rnd == args.rounds - 1:
+                out[(b, d)].update(compare(page, ref, "ppo"))
+            print(f"round {rnd + 1}: ppo block {b} dilate {d}: median {r['medianMs']:9.1f} ms, "
+                  f"{r['samplesPerPixel']:.2f} samples/px", flush=True)
+    page.page.evaluate("() => ppoNerf.viewer.setPolicyBlock(1, 2)")
+    base = median(out[(1, 0)]["frames_ms"])
+    return [{"block": b, "dilate": d, "median_ms": median(v["frames_ms"]), "over_per_pixel": median(v["frames_ms"]) / base,
+             **v} for (b, d), v in out.items()]
+
+
+DRAG_RECORDER = """() => { window.__drag = { timings: [], frames: [], start: null, end: null };
+  const v = ppoNerf.viewer;
+  v.on('timing', (t) => __drag.timings.push({ ...t, t: performance.now() }));
+  v.on('frame', (f) => __drag.frames.push({ kind: f.kind, scale: f.renderScale, t: performance.now() })); }"""
+
+
+def interactive(browser, srv, n, args) -> dict:
+    """The free view at n x n: a scripted drag of --drag-seconds, a mouse move every 16 ms."""
+    frag = f"#scale=1&accum=1&budget={args.budget:g}" + (f"&minscale={args.min_scale:g}" if args.min_scale else "")
+    page = open_viewer(browser, srv.url + "index.html" + frag, viewport=(n, n))
+    p = page.page
+    try:
+        page.wait_ready(7200)
+        first = p.evaluate(STATE)
+        p.evaluate(DRAG_RECORDER)
+        p.evaluate("() => { __drag.start = performance.now(); }")
+        p.mouse.move(n * 0.3, n * 0.5)
+        p.mouse.down()
+        moves = int(args.drag_seconds * 1000 / 16)
+        for i in range(moves):
+            p.mouse.move(n * 0.3 + 3 * (i % 60), n * 0.5 + 0.5 * (i % 20))
+            p.wait_for_timeout(16)
+        p.mouse.up()
+        p.evaluate("() => { __drag.end = performance.now(); }")
+        p.wait_for_timeout(2000)  # the timer queries of the last frames come back
+        rec = p.evaluate("() => __drag")
+        state = p.evaluate(STATE)
+    finally:
+        p.close()
+    during = [t for t in rec["timings"] if t["kind"] == "interactive" and rec["start"] <= t["t"]]
+    shown = [f["t"] for f in rec["frames"] if f["kind"] == "interactive" and rec["start"] <= f["t"] <= rec["end"]]
+    ms = [t["ms"] for t in during]
+    med = median(ms)
+    return {"size": [n, n], "budget_ms": args.budget, "drag_seconds": args.drag_seconds, "mouse_moves": moves,
+            "frames": len(ms), "median_ms": med, "p90_ms": float(np.percentile(ms, 90)) if ms else None,
+            "max_ms": max(ms) if ms else None, "clock": during[0]["clock"] if during else None,
+            "frames_ms": ms, "scales": [t["scale"] for t in during], "median_scale": median([t["scale"] for t in during]),
+            "median_interval_ms": median(list(np.diff(shown))) if len(shown) > 1 else None,
+            "viewer_interactive_ms": state["interactiveMs"], "over_budget_at_min_scale": state["overBudget"],
+            "within_1_5x_budget": med is not None and med <= 1.5 * args.budget,
+            "free_view_first_frame_ms": first["firstFrameMs"], "free_view_ready_ms": first["readyMs"]}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--run", type=Path)
     src.add_argument("--bundle", type=Path)
-    ap.add_argument("--size", type=int, default=100, help="frame width = height in pixels")
-    ap.add_argument("--samplers", default="ppo,uniform,occupancy")
+    ap.add_argument("--size", type=int, default=400, help="frame width = height in pixels")
+    ap.add_argument("--samplers", default="ppo,occupancy,uniform")
     ap.add_argument("--frames", type=int, default=3, help="timed frames per sampler and round")
-    ap.add_argument("--rounds", type=int, default=3, help="rounds over the samplers (uniform: first round only)")
-    ap.add_argument("--uniform-frames", type=int, default=2, help="timed frames of the (slow) uniform sampler")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds over the samplers (uniform: first round only)")
+    ap.add_argument("--uniform-frames", type=int, default=1, help="timed frames of the (slow) uniform sampler")
+    ap.add_argument("--blocks", default="2:1,2:2,4:1,4:2", help="policy block:dilate variants ('' for none)")
+    ap.add_argument("--budget", type=float, default=33.0, help="frame-time budget of the drag, ms")
+    ap.add_argument("--min-scale", type=float, default=None, help="the viewer's minimum scale (default: its own)")
+    ap.add_argument("--drag-seconds", type=float, default=8.0)
+    ap.add_argument("--skip", default="", help="comma-separated parts to skip: steady, blocks, drag")
+    ap.add_argument("--gpu", action="store_true", help="Chromium on the GPU (hardware ANGLE), not SwiftShader")
     ap.add_argument("--output", type=Path, default=None, help="JSON to write")
-    ap.add_argument("--policy-weights", default="auto", choices=["auto", "uniform", "texture"],
-                    help="where the viewer keeps the policy's weights")
+    ap.add_argument("--policy-weights", default="auto", choices=["auto", "uniform", "texture"])
     args = ap.parse_args(argv)
+    skip = set(filter(None, args.skip.split(",")))
 
     tmp = None
     if args.run:
         tmp = tempfile.TemporaryDirectory()
         bundle = Path(tmp.name) / "bundle"
-        summary = export_run(args.run, bundle)
-        print(format_summary(summary))
+        export_run(args.run, bundle)
     else:
         bundle = args.bundle
     m = read_manifest(bundle)
     c2w, fov, n = m["camera"]["c2w"], m["camera"]["fov_x"], args.size
-    samplers = args.samplers.split(",")
-    results = []
-    from ppo_nerf.web.headless import chromium_path
-
-    with BundleServer(bundle, port=0) as srv, open_browser() as browser:
-        page = open_viewer(browser, srv.url + "index.html" + camera_hash(c2w, n, n, fov, samplers[0], policy=args.policy_weights))
-        page.wait_ready(600)
-        gpu = page.page.evaluate("() => ppoNerf.gpu")
-        policy_weights = page.page.evaluate("() => ppoNerf.policyWeights")
-        # Rounds alternate the samplers so that a drift of the (shared, noisy) machine hits them alike;
-        # the slow uniform sampler runs in the first round only.
-        frames_ms: dict[str, list] = {s: [] for s in samplers}
-        spp: dict[str, float] = {}
-        for rnd in range(args.rounds):
-            for s in samplers:
-                if s == "uniform" and rnd > 0:
-                    continue
-                r = page.benchmark(args.uniform_frames if s == "uniform" else args.frames, s, timeout_s=3600)
-                frames_ms[s] += r["framesMs"]
-                spp[s] = r["samplesPerPixel"]
-                print(f"round {rnd + 1}: {s:10s} median {r['medianMs']:9.1f} ms, {r['samplesPerPixel']:.2f} samples/px",
-                      flush=True)
-        import imageio.v2 as imageio
-
-        for s in samplers:
-            page.benchmark(1, s, timeout_s=3600)  # leave this sampler's frame for the snapshot
-            img = imageio.imread(io.BytesIO(page.snapshot_png()))[..., :3]
-            _, model = load_bundle(bundle, s)
-            out = render_view(model, single_camera(torch.tensor(c2w).view(4, 4), n, n, fov), 0, model.field.aabb,
-                              torch.tensor(m["scene"]["background"]))
-            ref = (out["rgb"].numpy() * 255 + 0.5).astype(np.uint8)
-            cost = pixel_cost(m, s, spp[s])
-            results.append({
-                "sampler": s, "frames": len(frames_ms[s]), "median_ms": statistics.median(frames_ms[s]),
-                "frames_ms": frames_ms[s], "samples_per_pixel": spp[s],
-                "pytorch_samples_per_pixel": float(out["samples_per_ray"].float().mean()),
-                "psnr_vs_pytorch": float(psnr(torch.from_numpy(img / 255.0), torch.from_numpy(ref / 255.0))),
-                "fetches_per_pixel": cost["fetches"], "macs_per_pixel": cost["macs"],
-                "policy_weight_reads_per_pixel": cost["policy_weight_reads"], "policy_weights": policy_weights,
-            })
-    by = {r["sampler"]: r for r in results}
-    px_rate = 800 * 800 * 60
-    for r in results:
-        r["at_800x800_60fps"] = {"tmac_per_s": r["macs_per_pixel"] * px_rate / 1e12,
-                                 "gfetch_per_s": r["fetches_per_pixel"] * px_rate / 1e9}
+    samplers = [s for s in args.samplers.split(",") if s in m["sampler"]["modes"]]
+    variants = [tuple(int(x) for x in v.split(":")) for v in args.blocks.split(",") if v]
+    ref = Reference(bundle, m, n)
     report = {
         "command": " ".join([Path(sys.argv[0]).as_posix()] + list(argv if argv is not None else sys.argv[1:])),
-        "bundle": {"source": m["source"], "weights_bytes": m["weights"]["bytes"],
-                   "log2_hashmap_size": m["field"]["grid"]["log2_hashmap_size"]},
+        "bundle": {"source": m["source"], "log2_hashmap_size": m["field"]["grid"]["log2_hashmap_size"],
+                   "bytes": bundle_bytes(bundle)},
         "size": [n, n], "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
-        "browser": chromium_version(chromium_path()), "webgl_renderer": gpu, "policy_weights": policy_weights,
-        "field_cost": field_cost(m), "policy_cost": policy_cost(m) if "ppo" in m["sampler"] else None,
-        "results": results,
+        "browser": chromium_version(chromium_path()), "gpu_flag": args.gpu,
+        "field_cost": field_cost(m), "policy_cost": policy_cost(m) if m["sampler"].get("ppo") else None,
     }
-    if "uniform" in by and "ppo" in by:
-        report["uniform_over_ppo"] = by["uniform"]["median_ms"] / by["ppo"]["median_ms"]
-    if "occupancy" in by and "ppo" in by:
-        report["occupancy_over_ppo"] = by["occupancy"]["median_ms"] / by["ppo"]["median_ms"]
-    print(f"\n{n}x{n}, {gpu}, {report['browser']}\n")
-    print("| sampler | median frame ms | samples/px (browser / PyTorch) | PSNR vs PyTorch | fetches/px | MACs/px | "
-          "800x800@60: TMAC/s | Gfetch/s |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in results:
-        a = r["at_800x800_60fps"]
-        print(f"| {r['sampler']} | {r['median_ms']:.1f} | {r['samples_per_pixel']:.2f} / {r['pytorch_samples_per_pixel']:.2f} "
-              f"| {r['psnr_vs_pytorch']:.1f} dB | {r['fetches_per_pixel']:,.0f} | {r['macs_per_pixel']:,.0f} | "
-              f"{a['tmac_per_s']:.2f} | {a['gfetch_per_s']:.1f} |")
-    for k in ("uniform_over_ppo", "occupancy_over_ppo"):
-        if k in report:
-            print(f"{k}: {report[k]:.2f}")
+    with BundleServer(bundle, port=0) as srv, open_browser(gpu=args.gpu) as browser:
+        page = open_viewer(browser, srv.url + "index.html" + camera_hash(c2w, n, n, fov, samplers[0], policy=args.policy_weights))
+        try:
+            page.wait_ready(7200)
+            st = page.page.evaluate(STATE)
+            report.update({"webgl_renderer": st["gpu"], "policy_weights": st["policyWeights"], "timer": st["timer"],
+                           "exact_first_frame_ms": st["firstFrameMs"], "exact_ready_ms": st["readyMs"]})
+            print(f"{st['gpu']}: first frame {st['firstFrameMs']:.0f} ms after navigation", flush=True)
+            if "steady" not in skip:
+                report["results"] = steady(page, m, ref, samplers, args)
+            if "blocks" not in skip and variants and "ppo" in samplers:
+                report["policy_blocks"] = blocks(page, ref, variants, args)
+        finally:
+            page.page.close()
+        if "drag" not in skip:
+            report["interactive"] = interactive(browser, srv, n, args)
+    print_tables(report)
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.write_text(json.dumps(report, indent=1) + "\n")
@@ -180,6 +245,34 @@ def main(argv=None) -> int:
     if tmp:
         tmp.cleanup()
     return 0
+
+
+def print_tables(r: dict) -> None:
+    n = r["size"][0]
+    b = r["bundle"]["bytes"]
+    print(f"\n{n}x{n}, {r['webgl_renderer']}, {r['browser']}\n")
+    print(f"bundle: {b['raw'] / 2**20:.2f} MiB raw, {b['gzip'] / 2**20:.2f} MiB gzipped (weights.bin "
+          f"{b['files']['weights.bin']['raw'] / 2**20:.2f} / {b['files']['weights.bin']['gzip'] / 2**20:.2f} MiB)")
+    print(f"first frame: exact camera {r['exact_first_frame_ms']:.0f} ms (ready {r['exact_ready_ms']:.0f} ms)")
+    if "results" in r:
+        print("\n| sampler | median frame ms | samples/px (browser / PyTorch) | PSNR vs PyTorch | fetches/px | MACs/px |")
+        print("|---|---|---|---|---|---|")
+        for x in r["results"]:
+            print(f"| {x['sampler']} | {x['median_ms']:.1f} | {x['samples_per_pixel']:.2f} / "
+                  f"{x['pytorch_samples_per_pixel']:.2f} | {x['psnr_vs_pytorch']:.1f} dB | {x['fetches_per_pixel']:,.0f} | "
+                  f"{x['macs_per_pixel']:,.0f} |")
+    if "policy_blocks" in r:
+        print("\n| policy block | dilation | median frame ms | / per pixel | samples/px | PSNR vs PyTorch (per-pixel policy) |")
+        print("|---|---|---|---|---|---|")
+        for x in r["policy_blocks"]:
+            print(f"| {x['block']}x{x['block']} | {x['dilate']} | {x['median_ms']:.1f} | {x['over_per_pixel']:.2f} | "
+                  f"{x['samples_per_pixel']:.2f} | {x['psnr_vs_pytorch']:.1f} dB |")
+    if "interactive" in r:
+        x = r["interactive"]
+        print(f"\ndrag: {x['frames']} frames, median {x['median_ms']} ms ({x['clock']}), p90 {x['p90_ms']}, "
+              f"scale {x['median_scale']}, interval {x['median_interval_ms']} ms, within 1.5x budget: "
+              f"{x['within_1_5x_budget']}; free view first frame {x['free_view_first_frame_ms']:.0f} ms, "
+              f"ready {x['free_view_ready_ms']:.0f} ms")
 
 
 if __name__ == "__main__":

@@ -180,3 +180,135 @@ def test_file_url_says_to_use_a_server(bundle, browser):
             page.wait_ready(TIMEOUT)
     finally:
         page.page.close()
+
+
+def drag(p, start, steps, dx=6, dy=1, pause_ms=40):
+    """A mouse drag over the canvas: `steps` moves of (dx, dy) pixels, `pause_ms` apart."""
+    p.mouse.move(*start)
+    p.mouse.down()
+    for i in range(1, steps + 1):
+        p.mouse.move(start[0] + i * dx, start[1] + i * dy)
+        p.wait_for_timeout(pause_ms)
+    p.mouse.up()
+
+
+RECORD_FRAMES = """() => { window.__frames = [];
+  ppoNerf.viewer.on('frame', (s) => __frames.push({kind: s.kind, scale: s.renderScale, acc: s.accumulated})); }"""
+
+
+def test_budget_lowers_the_resolution_while_dragging_and_restores_it(bundle, server, browser):
+    # a 1 ms budget that no frame here can hold: while the camera moves, frames fall to the minimum scale
+    page = open_viewer(browser, server.url + "#scale=0.1&budget=1&minscale=0.25&accum=2", viewport=(400, 300))
+    p = page.page
+    try:
+        page.wait_ready(TIMEOUT)
+        assert p.evaluate("() => [ppoNerf.renderScale, ppoNerf.frameBudgetMs, ppoNerf.timer]") == [1, 1, "gpu"]
+        p.evaluate(RECORD_FRAMES)
+        drag(p, (60, 240), steps=6)  # below the panel
+        p.wait_for_function("() => ppoNerf.accumulated === 2 && ppoNerf.renderScale === 1", timeout=TIMEOUT * 1000)
+        frames = p.evaluate("() => __frames")
+        state = p.evaluate("() => ({ms: ppoNerf.interactiveMs, over: ppoNerf.overBudget, w: ppoNerf.width})")
+        stats = p.inner_text("#stats")
+    finally:
+        p.close()
+    moving = [f for f in frames if f["kind"] == "interactive"]
+    assert moving and all(f["scale"] == 0.25 and f["acc"] == 0 for f in moving), frames
+    # still again: the full-resolution frame, then one jittered frame averaged in
+    assert [f["kind"] for f in frames[-2:]] == ["full", "jitter"] and frames[-1]["acc"] == 2, frames
+    assert state["ms"] > 1 and state["over"] and state["w"] == 40
+    assert "over budget" in stats and "2/2 frames" in stats
+
+
+def test_accumulation_converges_to_an_antialiased_frame(bundle, server, browser):
+    m = read_manifest(bundle)
+    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
+    w, h, k = 40, 30, 4
+    page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, "ppo", accum=8))
+    try:
+        page.wait_ready(TIMEOUT)
+        page.page.wait_for_function("() => ppoNerf.accumulated === 8", timeout=TIMEOUT * 1000)
+        img = imageio.imread(io.BytesIO(page.snapshot_png()))[..., :3] / 255.0
+    finally:
+        page.page.close()
+    # the anti-aliased reference: PyTorch at 4x4 samples per pixel, box-filtered
+    fine, _ = torch_render(bundle, "ppo", c2w, w * k, h * k, fov)
+    ref = fine.reshape(h, k, w, k, 3).astype(np.float64).mean(axis=(1, 3)) / 255.0
+    single, _ = torch_render(bundle, "ppo", c2w, w, h, fov)
+    p_acc = float(psnr(torch.from_numpy(img), torch.from_numpy(ref)))
+    p_one = float(psnr(torch.from_numpy(single / 255.0), torch.from_numpy(ref)))
+    assert p_acc >= p_one, (p_acc, p_one)
+
+
+def test_context_loss_and_restore(bundle, server, browser):
+    m = read_manifest(bundle)
+    url = server.url + "index.html" + camera_hash(m["camera"]["c2w"], 40, 30, m["camera"]["fov_x"], "occupancy",
+                                                  timer="wall")
+    page = open_viewer(browser, url)
+    p = page.page
+    try:
+        page.wait_ready(TIMEOUT)
+        assert p.evaluate("() => ppoNerf.timer") == "wall"
+        before = page.snapshot_png()
+        frames = p.evaluate("() => ppoNerf.frames")
+        p.evaluate("""async () => {
+          const v = ppoNerf.viewer;
+          const ext = v.gl.getExtension('WEBGL_lose_context');
+          const lost = new Promise((r) => v.on('contextlost', r));
+          ext.loseContext();
+          await lost;
+          const restored = new Promise((r) => v.on('contextrestored', r));
+          ext.restoreContext();
+          await restored;
+        }""")
+        p.wait_for_function(f"() => ppoNerf.frames > {frames} && ppoNerf.accumulated === 1", timeout=TIMEOUT * 1000)
+        after = page.snapshot_png()
+        assert p.evaluate("() => ppoNerf.error") is None
+    finally:
+        p.close()
+    a, b = (imageio.imread(io.BytesIO(x)) for x in (before, after))
+    assert a.shape == b.shape and np.array_equal(a, b)
+
+
+def test_policy_per_block(bundle, server, browser):
+    m = read_manifest(bundle)
+    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
+    w, h = 40, 30
+    ref, ref_spp = torch_render(bundle, "ppo", c2w, w, h, fov)
+    page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, "ppo", block=2, dilate=2))
+    try:
+        state = page.wait_ready(TIMEOUT)
+        img = imageio.imread(io.BytesIO(page.snapshot_png()))[..., :3]
+    finally:
+        page.page.close()
+    value = float(psnr(torch.from_numpy(img / 255.0), torch.from_numpy(ref / 255.0)))
+    # the dilated mask evaluates at least what the per-pixel policy does, so the image stays close
+    assert value >= 30.0, value
+    assert state["samplesPerPixel"] >= 0.95 * ref_spp, (state["samplesPerPixel"], ref_spp)
+
+
+def test_embed_page_with_two_viewers(bundle, server, browser):
+    page = open_viewer(browser, server.url + "embed.html#scale=0.1&accum=1", viewport=(1000, 700))
+    p = page.page
+    try:
+        p.wait_for_function("() => window.viewers && viewers.a.isReady && viewers.b.isReady", timeout=TIMEOUT * 1000)
+        frame = p.frame_locator("#frame")
+        p.wait_for_function("() => document.getElementById('frame').contentWindow.ppoNerf?.ready",
+                            timeout=TIMEOUT * 1000)
+        assert p.evaluate("() => [viewers.a.sampler, viewers.b.sampler, viewers.a.error, viewers.b.error]") == \
+            ["ppo", "occupancy", None, None]
+        assert frame.locator("#overlay").is_hidden()
+        # the camera API and events: the left viewer orbits, the right one follows
+        p.evaluate("""() => new Promise((resolve) => {
+          const n = viewers.b.stats.frames;
+          viewers.b.on('frame', () => { if (viewers.b.stats.frames > n) resolve(); });
+          viewers.a.orbit(40, 0);
+        })""")
+        ca, cb = p.evaluate("() => [viewers.a.getCamera().c2w, viewers.b.getCamera().c2w]")
+        assert np.allclose(ca, cb)
+        # transparent: the page's own background shows where the scene is empty
+        corner = p.evaluate("""() => { const c = document.createElement('canvas'); c.width = c.height = 1;
+          const ctx = c.getContext('2d'); ctx.drawImage(document.getElementById('a'), 0, 0, 1, 1, 0, 0, 1, 1);
+          return Array.from(ctx.getImageData(0, 0, 1, 1).data); }""")
+        assert corner[3] < 10, corner  # the canvas's own alpha: nothing drawn there
+    finally:
+        p.close()

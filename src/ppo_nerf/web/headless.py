@@ -26,6 +26,13 @@ CHROMIUM_ARGS = [
 """SwiftShader WebGL2 without a display; no network of its own (this machine's is closed), and no GPU
 watchdog: a uniform-sampler frame on a CPU takes seconds."""
 
+GPU_CHROMIUM_ARGS = [a for a in CHROMIUM_ARGS if "swiftshader" not in a] + [
+    "--use-gl=angle", "--use-angle=gl-egl", "--enable-gpu", "--enable-gpu-rasterization",
+]
+"""Hardware WebGL2 without a display: ANGLE on the GPU's EGL driver (headless: no X server needed). Only for
+machines with a GPU (benchmarks/gpu_browser_protocol.sh); ``PPO_NERF_ANGLE`` picks another ANGLE backend
+(``vulkan``)."""
+
 
 def chromium_path() -> Optional[str]:
     """The Chromium binary to use, or None where there is none."""
@@ -87,16 +94,27 @@ class ViewerPage:
         self.page.screenshot(path=str(path))
 
 
+def chromium_args(gpu: bool = False) -> list[str]:
+    """SwiftShader's flags, or (gpu) the hardware ones with $PPO_NERF_ANGLE as the ANGLE backend where set."""
+    if not gpu:
+        return list(CHROMIUM_ARGS)
+    angle = os.environ.get("PPO_NERF_ANGLE")
+    return [a for a in GPU_CHROMIUM_ARGS if not (angle and a.startswith("--use-angle="))] + (
+        [f"--use-angle={angle}"] if angle else [])
+
+
 @contextmanager
-def open_browser(extra_args: Sequence[str] = ()) -> Iterator[object]:
-    """A headless Chromium (Playwright ``Browser``); raises PPONeRFError where none can start."""
+def open_browser(extra_args: Sequence[str] = (), gpu: bool = False) -> Iterator[object]:
+    """A headless Chromium (Playwright ``Browser``), on SwiftShader or (gpu) on the GPU; raises PPONeRFError
+    where none can start."""
     reason = browser_unavailable_reason()
     if reason:
         raise PPONeRFError(reason)
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=chromium_path(), headless=True, args=CHROMIUM_ARGS + list(extra_args))
+        browser = pw.chromium.launch(executable_path=chromium_path(), headless=True,
+                                     args=chromium_args(gpu) + list(extra_args))
         try:
             yield browser
         finally:

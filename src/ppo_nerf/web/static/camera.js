@@ -8,7 +8,9 @@ const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
 const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
 const norm = (a) => scale(a, 1 / Math.hypot(a[0], a[1], a[2]));
 
-/** Parses `#c2w=16 numbers&w=W&h=H&fovx=RAD&sampler=...` (plus heatmap=1, overlay=0, scale=S). */
+/** Parses `#c2w=16 numbers&w=W&h=H&fovx=RAD&sampler=...`, plus heatmap=1, overlay=0, scale=S (full resolution /
+ * canvas), budget=MS, minscale=S, accum=N, block=1|2|4, dilate=0|1|2, transparent=1, timer=auto|wall and
+ * policy=auto|uniform|texture. */
 export function parseHash(hash) {
   const out = {};
   const params = new URLSearchParams(hash.replace(/^#/, ""));
@@ -46,6 +48,36 @@ export function parseHash(hash) {
   if (params.has("overlay")) out.overlay = params.get("overlay") !== "0";
   const s = num("scale");
   if (s !== undefined) out.scale = Math.min(Math.max(s, 0.05), 2);
+  const budget = num("budget");
+  if (budget !== undefined) {
+    if (!(budget > 0)) throw new Error(`URL: budget=${budget} must be a positive number of milliseconds`);
+    out.budgetMs = budget;
+  }
+  const minScale = num("minscale");
+  if (minScale !== undefined) {
+    if (!(minScale > 0 && minScale <= 1)) throw new Error(`URL: minscale=${minScale} must be in (0, 1]`);
+    out.minScale = minScale;
+  }
+  const accum = num("accum");
+  if (accum !== undefined) {
+    if (!(Number.isInteger(accum) && accum >= 1 && accum <= 1024)) throw new Error(`URL: accum=${accum} must be an integer in 1..1024`);
+    out.accumulate = accum;
+  }
+  const block = num("block");
+  if (block !== undefined) {
+    if (![1, 2, 4].includes(block)) throw new Error(`URL: block=${block} must be 1, 2 or 4`);
+    out.policyBlock = block;
+  }
+  const dilate = num("dilate");
+  if (dilate !== undefined) {
+    if (![0, 1, 2].includes(dilate)) throw new Error(`URL: dilate=${dilate} must be 0, 1 or 2`);
+    out.dilate = dilate;
+  }
+  if (params.has("transparent")) out.transparent = params.get("transparent") === "1";
+  if (params.has("timer")) {
+    out.timer = params.get("timer");
+    if (!["auto", "wall"].includes(out.timer)) throw new Error(`URL: timer=${out.timer} must be auto or wall`);
+  }
   return out;
 }
 
@@ -69,11 +101,23 @@ export function lookAt(eye, target, up) {
 export class OrbitControls {
   constructor(c2w, target, up) {
     this.up = norm(up);
-    this.exact = c2w; // shown as given until the user moves
+    this.sceneTarget = target;
+    this.exact = null;
+    this.target = null;
+    this.radius = 1;
+    this.azimuth = 0;
+    this.elevation = 0;
+    this.detach = () => {};
+    this.set(c2w);
+  }
+
+  /** Moves the camera to c2w, shown as given until the user moves it; orbiting then goes round the point on
+   * its view ray closest to the scene's centre. */
+  set(c2w) {
+    this.exact = c2w;
     const eye = [c2w[3], c2w[7], c2w[11]];
     const fwd = norm([-c2w[2], -c2w[6], -c2w[10]]);
-    // the orbit centre: the point on the view ray closest to the scene's centre
-    const dist = Math.max(dot(sub(target, eye), fwd), 1e-3);
+    const dist = Math.max(dot(sub(this.sceneTarget, eye), fwd), 1e-3);
     this.target = add(eye, scale(fwd, dist));
     this.radius = dist;
     const rel = norm(sub(eye, this.target));
@@ -117,7 +161,7 @@ export class OrbitControls {
     this.radius = Math.max(1e-3, this.radius * factor);
   }
 
-  /** Wires pointer and wheel events of `el`; onChange() after every move. */
+  /** Wires pointer and wheel events of `el`; onChange() after every move. Sets this.detach, which unwires them. */
   attach(el, onChange) {
     const pointers = new Map();
     let last = null;
@@ -127,38 +171,45 @@ export class OrbitControls {
       const spread = ps.length > 1 ? Math.hypot(ps[0].x - ps[1].x, ps[0].y - ps[1].y) : 0;
       return { c, spread };
     };
-    el.addEventListener("contextmenu", (e) => e.preventDefault());
-    el.addEventListener("pointerdown", (e) => {
-      el.setPointerCapture(e.pointerId);
-      pointers.set(e.pointerId, { x: e.clientX, y: e.clientY, button: e.button, shift: e.shiftKey });
-      last = centroid();
-    });
-    el.addEventListener("pointermove", (e) => {
-      if (!pointers.has(e.pointerId)) return;
-      const p = pointers.get(e.pointerId);
-      p.x = e.clientX;
-      p.y = e.clientY;
-      const now = centroid();
-      const dx = now.c[0] - last.c[0];
-      const dy = now.c[1] - last.c[1];
-      if (pointers.size >= 2) {
-        if (last.spread > 0 && now.spread > 0) this.zoom(last.spread / now.spread);
-        this.pan(dx, dy, el.clientHeight);
-      } else if (p.button === 2 || p.button === 1 || p.shift) {
-        this.pan(dx, dy, el.clientHeight);
-      } else {
-        this.orbit(dx, dy);
-      }
-      last = now;
-      onChange();
-    });
-    const up = (e) => { pointers.delete(e.pointerId); last = centroid(); };
-    el.addEventListener("pointerup", up);
-    el.addEventListener("pointercancel", up);
-    el.addEventListener("wheel", (e) => {
-      e.preventDefault();
-      this.zoom(Math.exp(Math.sign(e.deltaY) * Math.min(Math.abs(e.deltaY), 100) * 0.002));
-      onChange();
-    }, { passive: false });
+    const handlers = {
+      contextmenu: (e) => e.preventDefault(),
+      pointerdown: (e) => {
+        el.setPointerCapture(e.pointerId);
+        pointers.set(e.pointerId, { x: e.clientX, y: e.clientY, button: e.button, shift: e.shiftKey });
+        last = centroid();
+      },
+      pointermove: (e) => {
+        if (!pointers.has(e.pointerId)) return;
+        const p = pointers.get(e.pointerId);
+        p.x = e.clientX;
+        p.y = e.clientY;
+        const now = centroid();
+        const dx = now.c[0] - last.c[0];
+        const dy = now.c[1] - last.c[1];
+        if (pointers.size >= 2) {
+          if (last.spread > 0 && now.spread > 0) this.zoom(last.spread / now.spread);
+          this.pan(dx, dy, el.clientHeight);
+        } else if (p.button === 2 || p.button === 1 || p.shift) {
+          this.pan(dx, dy, el.clientHeight);
+        } else {
+          this.orbit(dx, dy);
+        }
+        last = now;
+        onChange();
+      },
+      pointerup: (e) => { pointers.delete(e.pointerId); last = centroid(); },
+      wheel: (e) => {
+        e.preventDefault();
+        this.zoom(Math.exp(Math.sign(e.deltaY) * Math.min(Math.abs(e.deltaY), 100) * 0.002));
+        onChange();
+      },
+    };
+    handlers.pointercancel = handlers.pointerup;
+    this.detach();
+    for (const [type, fn] of Object.entries(handlers)) el.addEventListener(type, fn, type === "wheel" ? { passive: false } : undefined);
+    this.detach = () => {
+      for (const [type, fn] of Object.entries(handlers)) el.removeEventListener(type, fn);
+      this.detach = () => {};
+    };
   }
 }

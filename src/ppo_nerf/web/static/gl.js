@@ -2,8 +2,9 @@
 
 export class ViewerError extends Error {}
 
-export function createContext(canvas) {
-  const gl = canvas.getContext("webgl2", { antialias: false, depth: false, alpha: false,
+/** options.alpha: a canvas the page shows through (the display pass writes premultiplied colour). */
+export function createContext(canvas, options = {}) {
+  const gl = canvas.getContext("webgl2", { antialias: false, depth: false, alpha: !!options.alpha, premultipliedAlpha: true,
     preserveDrawingBuffer: true, powerPreference: "high-performance" });
   if (!gl) {
     throw new ViewerError("This browser has no WebGL2: the viewer needs it (try a recent Chrome, Firefox, " +

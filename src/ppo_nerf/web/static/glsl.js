@@ -35,10 +35,13 @@ uniform vec4 uIntr;      // fx, fy, cx, cy in pixels of the render target
 uniform vec2 uSize;      // render target width, height
 uniform vec3 uAabbMin;
 uniform vec3 uAabbMax;
+uniform float uRayScale; // pixels of the frame per fragment: the policy pass runs once per 1, 2 or 4 pixel block
+uniform vec2 uJitter;    // sub-pixel offset of an accumulated frame (0 for the first, exact frame)
 
 void cameraRay(out vec3 o, out vec3 d) {
-  float u = gl_FragCoord.x;               // = column + 0.5
-  float v = uSize.y - gl_FragCoord.y;     // = row from the top + 0.5
+  // x * 1.0 + 0.0 is x exactly: the exact frame keeps PyTorch's pixel centres
+  float u = gl_FragCoord.x * uRayScale + uJitter.x;              // = column + 0.5
+  float v = uSize.y - (gl_FragCoord.y * uRayScale + uJitter.y);  // = row from the top + 0.5
   vec3 dc = vec3((u - uIntr.z) / uIntr.x, -(v - uIntr.w) / uIntr.y, -1.0);
   d = uRot * dc;
   d = d / length(d);
@@ -57,6 +60,14 @@ vec2 intersectBox(vec3 o, vec3 d) {
   return vec2(near, max(far, near));
 }
 `;
+
+/** The first lines of every pass over a ray's bins (main() of the policy and marching passes): the ray o, d of
+ * this fragment, its segment nf through the box and the bins' length, as PyTorch's bins `near + i * step`. */
+export const RAY_BINS = `
+  vec3 o, d;
+  cameraRay(o, d);
+  vec2 nf = intersectBox(o, d);
+  float step = (nf.y - nf.x) / float(NBINS);`;
 
 export function gridCode(res) {
   return `

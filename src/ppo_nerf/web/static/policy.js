@@ -5,7 +5,7 @@
 // The policy (~300 KB) goes to uniform blocks as mat4 tiles, as the field's MLPs, where the GPU allows
 // 64 KiB blocks (desktop GPUs, SwiftShader), else its tiles sit in an RGBA32F texture.
 
-import { CAMERA, ceil4, glslFloat, gridCode, HEADER } from "./glsl.js";
+import { CAMERA, RAY_BINS, ceil4, glslFloat, gridCode, HEADER } from "./glsl.js";
 
 /** Layout of the policy texture: mat4 tiles of every layer (4 texels each), then the biases. */
 export function policyLayout(manifest) {
@@ -118,11 +118,7 @@ const int NBINS = ${K};
 const float THRESHOLD = ${glslFloat(p.threshold)};
 layout(location = 0) out uvec4 oMask0;
 layout(location = 1) out uvec4 oMask1;
-void main() {
-  vec3 o, d;
-  cameraRay(o, d);
-  vec2 nf = intersectBox(o, d);
-  float step = (nf.y - nf.x) / float(NBINS);
+void main() {${RAY_BINS}
   float s[${in4 * 4}];
   // Fourier(direction, ${p.dir_freqs}) = [d, sin(2^k pi d), cos(2^k pi d) for k < ${p.dir_freqs}]
   s[0] = d.x; s[1] = d.y; s[2] = d.z;

@@ -1,17 +1,17 @@
-// The WebGL2 renderer: GPU resources for one bundle and the passes of one frame.
+// The WebGL2 renderer: the GPU resources of one bundle and the draws that make a frame.
 //
-//   ppo:        policy pass (per pixel: state -> actor MLP -> 192-bit mask in two RGBA32UI targets)
-//               -> marching pass over the selected intervals only, with early termination
+//   ppo:        policy pass (per pixel, or per 2x2 / 4x4 block: state -> actor MLP -> 192-bit mask in two
+//               RGBA32UI targets) -> marching pass over the selected intervals only, with early termination
 //   occupancy:  marching pass that skips intervals in empty grid cells, with early termination
 //   uniform:    marching pass over every interval
-// The marching pass writes colour to RGB and the number of field evaluations to alpha of an RGBA8
-// target; a display pass shows it (or its samples-per-pixel heat map) on the canvas.
+// A frame is drawn as scissored tiles of each pass (scheduler.js decides how many per animation frame), into
+// the canvas's targets (targets.js): colour + samples per pixel in RGBA8, opacity in R8.
 
 import { fieldLayout } from "./field.js";
-import { compile, checkCapabilities, framebuffer, texture2D, texture3D, uniformBuffer, ViewerError } from "./gl.js";
+import { compile, checkCapabilities, texture2D, texture3D, uniformBuffer, ViewerError } from "./gl.js";
 import { FULLSCREEN_VS } from "./glsl.js";
 import { policyBlocks, policyFS, policyLayout } from "./policy.js";
-import { DISPLAY_FS, marchFS } from "./shaders.js";
+import { marchFS } from "./shaders.js";
 
 const pow2AtLeast = (n) => 2 ** Math.ceil(Math.log2(Math.max(n, 1)));
 
@@ -43,7 +43,7 @@ export class Renderer {
     this.manifest = manifest;
     this.modes = manifest.sampler.modes;
     this.programs = {};
-    this.targets = null;
+    this.bias0 = { c2w: null, value: null }; // the policy's first bias, folded for the last camera's origin
     const maxTex = gl.getParameter(gl.MAX_TEXTURE_SIZE);
     this.hashWidth = Math.min(4096, 2 ** Math.floor(Math.log2(maxTex)));
     const hashHeight = Math.ceil(manifest.field.grid.n_rows / this.hashWidth);
@@ -54,7 +54,6 @@ export class Renderer {
     this.uploadGrid(tensors);
     this.uploadPolicy(tensors, options.policyWeights ?? "auto");
     this.policyWeights = this.policyUbo ? "uniform" : this.policyTex ? "texture" : null;
-    this.display = compile(gl, FULLSCREEN_VS, DISPLAY_FS, "display");
     this.vao = gl.createVertexArray();
   }
 
@@ -167,23 +166,10 @@ export class Renderer {
     return this.programs[mode];
   }
 
-  ensureTargets(width, height) {
-    if (this.targets && this.targets.width === width && this.targets.height === height) return;
+  setCamera(u, cam, rayScale, jitter) {
     const gl = this.gl;
-    if (this.targets) {
-      for (const t of this.targets.textures) gl.deleteTexture(t);
-      for (const f of this.targets.fbs) gl.deleteFramebuffer(f);
-    }
-    const color = texture2D(gl, gl.RGBA8, gl.RGBA, gl.UNSIGNED_BYTE, width, height, null);
-    const m0 = texture2D(gl, gl.RGBA32UI, gl.RGBA_INTEGER, gl.UNSIGNED_INT, width, height, null);
-    const m1 = texture2D(gl, gl.RGBA32UI, gl.RGBA_INTEGER, gl.UNSIGNED_INT, width, height, null);
-    const frameFb = framebuffer(gl, [color]);
-    const maskFb = framebuffer(gl, [m0, m1]);
-    this.targets = { width, height, color, m0, m1, frameFb, maskFb, textures: [color, m0, m1], fbs: [frameFb, maskFb] };
-  }
-
-  setCamera(u, cam) {
-    const gl = this.gl;
+    gl.uniform1f(u.uRayScale, rayScale);
+    gl.uniform2f(u.uJitter, jitter[0], jitter[1]);
     const m = cam.c2w; // row-major 4x4
     gl.uniform3f(u.uOrigin, m[3], m[7], m[11]);
     gl.uniformMatrix3fv(u.uRot, false, [m[0], m[4], m[8], m[1], m[5], m[9], m[2], m[6], m[10]]);
@@ -196,6 +182,7 @@ export class Renderer {
 
   /** First policy layer's bias plus its origin columns times Fourier(origin), as the PyTorch float32 path. */
   policyBias0(c2w) {
+    if (this.bias0.c2w === c2w) return this.bias0.value; // every tile of a frame shares its camera
     const p = this.manifest.sampler.ppo;
     const P = this.policyFirst;
     const fr = Math.fround;
@@ -212,14 +199,15 @@ export class Renderer {
       for (let c = 0; c < P.nPos; c++) acc += P.W[r * P.inp + c] * fr(feat[c]);
       out[r] = acc;
     }
+    this.bias0 = { c2w, value: out };
     return out;
   }
 
-  bindField(march, cam) {
+  bindField(march, cam, targets, opts) {
     const gl = this.gl;
     const u = march.uniforms;
     gl.useProgram(march.program);
-    this.setCamera(u, cam);
+    this.setCamera(u, cam, 1, opts.jitter);
     const bg = this.manifest.scene.background;
     gl.uniform3f(u.uBackground, bg[0], bg[1], bg[2]);
     this.fieldBlocks.forEach((blk, i) => gl.bindBufferBase(gl.UNIFORM_BUFFER, i, blk.buffer));
@@ -232,93 +220,72 @@ export class Renderer {
     };
     bindTex("uHash", gl.TEXTURE_2D, this.hashTex);
     if (this.gridTex) bindTex("uGrid", gl.TEXTURE_3D, this.gridTex);
-    bindTex("uMask0", gl.TEXTURE_2D, this.targets.m0);
-    bindTex("uMask1", gl.TEXTURE_2D, this.targets.m1);
+    bindTex("uMask0", gl.TEXTURE_2D, targets.mask.m0);
+    bindTex("uMask1", gl.TEXTURE_2D, targets.mask.m1);
+    if (u.uMaskBlock) {
+      const b = opts.block;
+      gl.uniform1i(u.uMaskBlock, b);
+      gl.uniform2i(u.uMaskSize, Math.ceil(cam.width / b), Math.ceil(cam.height / b));
+      gl.uniform1i(u.uDilate, b > 1 ? opts.dilate : 0);
+    }
   }
 
-  /** Renders one frame of `cam` ({c2w, width, height, fx, fy, cx, cy}) with sampler `mode` into the frame target. */
-  render(cam, mode) {
+  bindPolicy(p, cam, opts) {
+    const gl = this.gl;
+    gl.useProgram(p.program);
+    this.setCamera(p.uniforms, cam, opts.block, opts.jitter);
+    gl.uniform4fv(p.uniforms.uPolicyBias0, this.policyBias0(cam.c2w));
+    if (this.policyUbo) {
+      this.policyBuffers.forEach((b, i) => gl.bindBufferBase(gl.UNIFORM_BUFFER, i, b));
+      gl.uniform4fv(p.uniforms.uPolicyBias, this.policyBias);
+    } else {
+      gl.activeTexture(gl.TEXTURE0);
+      gl.bindTexture(gl.TEXTURE_2D, this.policyTex);
+      gl.uniform1i(p.uniforms.uPolicy, 0);
+    }
+    gl.activeTexture(gl.TEXTURE1);
+    gl.bindTexture(gl.TEXTURE_3D, this.gridTex);
+    gl.uniform1i(p.uniforms.uGrid, 1);
+  }
+
+  /**
+   * One draw of a frame of `cam` ({c2w, width, height, fx, fy, cx, cy}) with sampler `mode`: d.pass "policy"
+   * over the rectangle d (x, y, w, h) of policy blocks, or "march" over the rectangle d of pixels, into
+   * `targets` (targets.js). opts: block (pixels per policy block side: 1, 2 or 4), dilate (0, 1, 2: see
+   * shaders.js), jitter ([dx, dy] pixels; [0, 0] for the exact frame).
+   */
+  draw(d, cam, mode, targets, opts) {
     const gl = this.gl;
     const progs = this.program(mode);
-    this.ensureTargets(cam.width, cam.height);
-    const T = this.targets;
     gl.bindVertexArray(this.vao);
-    gl.viewport(0, 0, cam.width, cam.height);
     gl.disable(gl.BLEND);
-    if (progs.policy) {
-      const p = progs.policy;
-      gl.bindFramebuffer(gl.FRAMEBUFFER, T.maskFb);
-      gl.useProgram(p.program);
-      this.setCamera(p.uniforms, cam);
-      gl.uniform4fv(p.uniforms.uPolicyBias0, this.policyBias0(cam.c2w));
-      if (this.policyUbo) {
-        this.policyBuffers.forEach((b, i) => gl.bindBufferBase(gl.UNIFORM_BUFFER, i, b));
-        gl.uniform4fv(p.uniforms.uPolicyBias, this.policyBias);
-      } else {
-        gl.activeTexture(gl.TEXTURE0);
-        gl.bindTexture(gl.TEXTURE_2D, this.policyTex);
-        gl.uniform1i(p.uniforms.uPolicy, 0);
-      }
-      gl.activeTexture(gl.TEXTURE1);
-      gl.bindTexture(gl.TEXTURE_3D, this.gridTex);
-      gl.uniform1i(p.uniforms.uGrid, 1);
-      gl.drawArrays(gl.TRIANGLES, 0, 3);
+    gl.enable(gl.SCISSOR_TEST);
+    gl.scissor(d.x, d.y, d.w, d.h);
+    if (d.pass === "policy") {
+      gl.bindFramebuffer(gl.FRAMEBUFFER, targets.mask.fb);
+      gl.viewport(0, 0, Math.ceil(cam.width / opts.block), Math.ceil(cam.height / opts.block));
+      this.bindPolicy(progs.policy, cam, opts);
+    } else {
+      gl.bindFramebuffer(gl.FRAMEBUFFER, targets.work.fb);
+      gl.viewport(0, 0, cam.width, cam.height);
+      this.bindField(progs.march, cam, targets, opts);
     }
-    gl.bindFramebuffer(gl.FRAMEBUFFER, T.frameFb);
-    this.bindField(progs.march, cam);
     gl.drawArrays(gl.TRIANGLES, 0, 3);
+    gl.disable(gl.SCISSOR_TEST);
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
   }
 
   /** Frees every GPU resource of this bundle (a live bundle replaces its renderer when training moves on). */
   dispose() {
     const gl = this.gl;
-    for (const t of [this.hashTex, this.gridTex, this.policyTex, ...(this.targets?.textures ?? [])]) if (t) gl.deleteTexture(t);
-    for (const f of this.targets?.fbs ?? []) gl.deleteFramebuffer(f);
+    for (const t of [this.hashTex, this.gridTex, this.policyTex]) if (t) gl.deleteTexture(t);
     for (const b of this.fieldBlocks) gl.deleteBuffer(b.buffer);
     for (const b of this.policyBuffers ?? []) gl.deleteBuffer(b);
     for (const p of Object.values(this.programs)) {
       gl.deleteProgram(p.march.program);
       if (p.policy) gl.deleteProgram(p.policy.program);
     }
-    gl.deleteProgram(this.display.program);
     gl.deleteVertexArray(this.vao);
-    this.targets = null;
-  }
-
-  /** Blocks until the GPU is done (a one-pixel read-back), so the caller can time the frame. */
-  sync() {
-    const gl = this.gl;
-    gl.bindFramebuffer(gl.FRAMEBUFFER, this.targets.frameFb);
-    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));
-    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
-  }
-
-  /** The last frame as RGBA bytes, bottom row first (alpha = samples per pixel). */
-  readFrame() {
-    const gl = this.gl;
-    const { width, height } = this.targets;
-    const px = new Uint8Array(width * height * 4);
-    gl.bindFramebuffer(gl.FRAMEBUFFER, this.targets.frameFb);
-    gl.readPixels(0, 0, width, height, gl.RGBA, gl.UNSIGNED_BYTE, px);
-    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
-    return { width, height, pixels: px };
-  }
-
-  /** Draws the last frame (or its heat map) over the whole canvas. */
-  present(canvasWidth, canvasHeight, heat) {
-    const gl = this.gl;
-    const d = this.display;
-    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
-    gl.viewport(0, 0, canvasWidth, canvasHeight);
-    gl.useProgram(d.program);
-    gl.activeTexture(gl.TEXTURE0);
-    gl.bindTexture(gl.TEXTURE_2D, this.targets.color);
-    gl.uniform1i(d.uniforms.uFrame, 0);
-    gl.uniform2f(d.uniforms.uCanvas, canvasWidth, canvasHeight);
-    gl.uniform1i(d.uniforms.uHeat, heat ? 1 : 0);
-    gl.uniform1f(d.uniforms.uMaxSpp, this.manifest.sampler.n_bins);
-    gl.bindVertexArray(this.vao);
-    gl.drawArrays(gl.TRIANGLES, 0, 3);
+    this.programs = {};
   }
 }

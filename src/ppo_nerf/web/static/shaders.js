@@ -1,4 +1,4 @@
-// The marching pass and the display pass of a frame. The field the marching pass evaluates is in field.js,
+// The marching, accumulation and display passes of a frame. The field the marching pass evaluates is in field.js,
 // the policy pass that selects the PPO mode's intervals in policy.js, what every pass shares in glsl.js.
 //
 // The maths mirror the PyTorch renderer exactly (ppo_nerf.web.bundle builds the reference):
@@ -7,7 +7,7 @@
 //            threshold (early termination); samples per pixel go to the colour target's alpha.
 
 import { fieldCode, shCode } from "./field.js";
-import { CAMERA, glslFloat, gridCode, HEADER } from "./glsl.js";
+import { CAMERA, RAY_BINS, glslFloat, gridCode, HEADER } from "./glsl.js";
 
 /** Fragment shader of the marching pass for one sampler mode: "uniform", "occupancy" or "ppo".
  *
@@ -22,10 +22,8 @@ export function marchFS(manifest, mode, hashWidth) {
   let gather = "";
   if (mode === "ppo") {
     gather = `
-  ivec2 px = ivec2(gl_FragCoord.xy);
-  uvec4 m0 = texelFetch(uMask0, px, 0);
-  uvec4 m1 = texelFetch(uMask1, px, 0);
-  uint words[8] = uint[8](m0.x, m0.y, m0.z, m0.w, m1.x, m1.y, m1.z, m1.w);`;
+  uint words[8];
+  maskAt(ivec2(gl_FragCoord.xy), words);`;
   } else if (mode === "occupancy") {
     gather = `
   uint words[8] = uint[8](0u, 0u, 0u, 0u, 0u, 0u, 0u, 0u);
@@ -48,14 +46,11 @@ export function marchFS(manifest, mode, hashWidth) {
   return HEADER + CAMERA + (mode !== "uniform" ? gridCode(s.occupancy.resolution) : "") +
     shCode(manifest.field.sh_degree) + fieldCode(manifest, hashWidth) + `
 uniform vec3 uBackground;
-${mode === "ppo" ? "uniform usampler2D uMask0;\nuniform usampler2D uMask1;" : ""}
+${mode === "ppo" ? maskCode(words) : ""}
 const int NBINS = ${K};
-out vec4 oColor;
-void main() {
-  vec3 o, d;
-  cameraRay(o, d);
-  vec2 nf = intersectBox(o, d);
-  float step = (nf.y - nf.x) / float(NBINS);
+layout(location = 0) out vec4 oColor;
+layout(location = 1) out vec4 oOpacity;
+void main() {${RAY_BINS}
   float sh[${Math.max(manifest.field.sh_degree ** 2, 1)}];
   shEncode(d, sh);${gather}
   float T = 1.0;
@@ -79,15 +74,81 @@ ${ert ? `    if (T < ${glslFloat(s.early_termination)}) break;` : ""}
   C += (1.0 - opacity) * uBackground;
   // samples per pixel ride in alpha (n <= 255): one read-back gives the image and the statistics
   oColor = vec4(clamp(C, 0.0, 1.0), float(min(n, 255)) / 255.0);
+  // the opacity lets a transparent canvas show the page where the scene shows its background
+  oOpacity = vec4(clamp(opacity, 0.0, 1.0), 0.0, 0.0, 1.0);
 }
 `;
 }
 
-/** Display pass: the frame (nearest-neighbour upscaled) or its samples-per-pixel heat map. */
+/** The PPO mask of a pixel. With the policy run once per block of uMaskBlock^2 pixels, a pixel's own block's mask
+ * misses what its ray meets and the block's centre ray does not (silhouettes, depth steps): uDilate 1 ORs the
+ * 3x3 blocks around it, 2 also widens every selected run by one interval each way (bins of neighbouring rays
+ * start at other depths). */
+function maskCode(words) {
+  return `
+uniform usampler2D uMask0;
+uniform usampler2D uMask1;
+uniform int uMaskBlock;
+uniform ivec2 uMaskSize;
+uniform int uDilate;
+void maskAt(ivec2 px, out uint w[8]) {
+  ivec2 q = px / uMaskBlock;
+  uvec4 m0 = texelFetch(uMask0, q, 0);
+  uvec4 m1 = texelFetch(uMask1, q, 0);
+  if (uDilate > 0) {
+    for (int dy = -1; dy <= 1; dy++) {
+      for (int dx = -1; dx <= 1; dx++) {
+        ivec2 r = clamp(q + ivec2(dx, dy), ivec2(0), uMaskSize - 1);
+        m0 |= texelFetch(uMask0, r, 0);
+        m1 |= texelFetch(uMask1, r, 0);
+      }
+    }
+  }
+  w = uint[8](m0.x, m0.y, m0.z, m0.w, m1.x, m1.y, m1.z, m1.w);
+  if (uDilate > 1) {
+    uint src[8] = w;
+    for (int i = 0; i < ${words}; i++) {
+      uint below = i > 0 ? src[i - 1] >> 31 : 0u;
+      uint above = i < ${words - 1} ? src[i + 1] << 31 : 0u;
+      w[i] = src[i] | (src[i] << 1) | below | (src[i] >> 1) | above;
+    }
+  }
+}
+`;
+}
+
+/** Accumulation pass: the running mean of the frames of one still camera (jittered after the first), in float where
+ * the GPU renders to float. The first frame is copied as it is, so a single frame stays bit-exact. Writes the
+ * mean (rgb, opacity) and an RGBA8 copy (mean rgb, the last frame's samples per pixel) that snapshots read. */
+export const ACCUMULATE_FS = HEADER + `
+uniform sampler2D uColor;    // the frame: rgb on the background, samples per pixel / 255
+uniform sampler2D uOpacity;
+uniform sampler2D uPrev;     // the mean so far
+uniform float uWeight;       // 1 / frames so far, this one included
+layout(location = 0) out vec4 oMean;
+layout(location = 1) out vec4 oShown;
+void main() {
+  ivec2 p = ivec2(gl_FragCoord.xy);
+  vec4 c = texelFetch(uColor, p, 0);
+  vec4 cur = vec4(c.rgb, texelFetch(uOpacity, p, 0).r);
+  bool first = uWeight >= 1.0;
+  vec4 mean = first ? cur : mix(texelFetch(uPrev, p, 0), cur, uWeight);
+  oMean = mean;
+  oShown = vec4(first ? c.rgb : mean.rgb, c.a);
+}
+`;
+
+/** Display pass: the accumulated frame (nearest-neighbour upscaled from its part of the targets) or its
+ * samples-per-pixel heat map. Transparent: premultiplied colour without the scene's background, so the
+ * page behind the canvas shows where the scene is empty. */
 export const DISPLAY_FS = HEADER + `
-uniform sampler2D uFrame;
+uniform sampler2D uMean;
+uniform sampler2D uShown;
+uniform ivec2 uFrame;        // the frame's size within the targets
 uniform vec2 uCanvas;
 uniform int uHeat;
+uniform int uTransparent;
+uniform vec3 uBackground;
 uniform float uMaxSpp;
 out vec4 oColor;
 // Turbo colour map (Mikhailov 2019), polynomial fit
@@ -104,15 +165,16 @@ vec3 turbo(float x) {
   return vec3(dot(v4, kr4) + dot(v2, kr2), dot(v4, kg4) + dot(v2, kg2), dot(v4, kb4) + dot(v2, kb2));
 }
 void main() {
-  ivec2 size = textureSize(uFrame, 0);
   vec2 uv = gl_FragCoord.xy / uCanvas;
-  ivec2 p = clamp(ivec2(uv * vec2(size)), ivec2(0), size - 1);
-  vec4 c = texelFetch(uFrame, p, 0);
+  ivec2 p = clamp(ivec2(uv * vec2(uFrame)), ivec2(0), uFrame - 1);
+  vec4 m = texelFetch(uMean, p, 0);
   if (uHeat == 1) {
-    float spp = c.a * 255.0;
+    float spp = texelFetch(uShown, p, 0).a * 255.0;
     oColor = vec4(spp < 0.5 ? vec3(0.0) : turbo(log(1.0 + spp) / log(1.0 + uMaxSpp)), 1.0);
+  } else if (uTransparent == 1) {
+    oColor = vec4(max(m.rgb - (1.0 - m.a) * uBackground, 0.0), m.a);
   } else {
-    oColor = vec4(c.rgb, 1.0);
+    oColor = vec4(m.rgb, 1.0);
   }
 }
 `;

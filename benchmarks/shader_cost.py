@@ -1,0 +1,51 @@
+"""Shader cost per pixel of the WebGL2 viewer, counted from a bundle's manifest (no browser): texel fetches,
+multiply-adds and policy weight reads per pixel, and what 800x800 at 60 fps would ask of a GPU.
+Used by ``benchmarks/browser_frame_time.py``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+PIXELS_800_60 = 800 * 800 * 60
+
+
+def field_cost(m: dict) -> dict:
+    """Per field evaluation: hash-table texel fetches and multiply-adds of the two MLPs."""
+    t = m["tensors"]
+    macs = sum(int(np.prod(t[f"{n}.weight"]["shape"])) for n in m["field"]["density_mlp"] + m["field"]["color_mlp"])
+    return {"fetches": 8 * m["field"]["grid"]["n_levels"], "macs": macs}
+
+
+def policy_cost(m: dict) -> dict:
+    """Per pixel: the actor MLP without the origin columns (folded on the CPU), its weight reads (vec4
+    loads from uniform blocks, or texel fetches where the GPU's blocks are too small) and the grid fetches."""
+    p = m["sampler"]["ppo"]
+    n_pos = 3 * (1 + 2 * p["pos_freqs"])
+    macs, tiles = 0, 0
+    for i, n in enumerate(p["policy"]):
+        out, inp = m["tensors"][f"{n}.weight"]["shape"]
+        inp -= n_pos if i == 0 else 0
+        macs += out * inp
+        tiles += math.ceil(out / 4) * math.ceil(inp / 4)
+    return {"macs": macs, "weight_reads": 4 * tiles, "fetches": m["sampler"]["n_bins"]}
+
+
+def pixel_cost(m: dict, mode: str, spp: float) -> dict:
+    f = field_cost(m)
+    k = m["sampler"]["n_bins"]
+    fetches, macs, weight_reads = spp * f["fetches"], spp * f["macs"], 0
+    if mode == "occupancy":
+        fetches += k
+    if mode == "ppo":
+        p = policy_cost(m)
+        fetches += p["fetches"]
+        macs += p["macs"]
+        weight_reads = p["weight_reads"]
+    return {"fetches": fetches, "macs": macs, "policy_weight_reads": weight_reads}
+
+
+def at_800x800_60fps(cost: dict) -> dict:
+    return {"tmac_per_s": cost["macs"] * PIXELS_800_60 / 1e12, "gfetch_per_s": cost["fetches"] * PIXELS_800_60 / 1e9}
