@@ -62,6 +62,20 @@ def chromium_version(path: str) -> str:
         return "unknown"
 
 
+def is_software(renderer: str) -> bool:
+    return any(k in renderer for k in ("SwiftShader", "llvmpipe", "softpipe", "Software"))
+
+
+def probe_renderer(gpu: bool) -> str:
+    """The WebGL renderer string a page gets (no bundle needed)."""
+    with open_browser(gpu=gpu) as browser:
+        page = browser.new_page()
+        page.set_content("<canvas></canvas>")
+        return page.evaluate("""() => { const gl = document.querySelector('canvas').getContext('webgl2');
+          if (!gl) return 'no WebGL2'; const d = gl.getExtension('WEBGL_debug_renderer_info');
+          return gl.getParameter(d ? d.UNMASKED_RENDERER_WEBGL : gl.RENDERER); }""")
+
+
 def median(xs):
     return statistics.median(xs) if xs else None
 
@@ -92,26 +106,28 @@ def compare(page, ref, mode: str) -> dict:
 
 
 def steady(page, m, ref, samplers, args) -> list[dict]:
-    # Rounds alternate the samplers so that a drift of the (shared, noisy) machine hits them alike.
+    # Rounds alternate the samplers so that a drift of the (shared, noisy) machine hits them alike; the slow
+    # uniform sampler runs in the first round only. Each sampler's last frame is compared with PyTorch as soon as
+    # it is drawn (benchmark() leaves it on screen).
     frames_ms: dict[str, list] = {s: [] for s in samplers}
     spp: dict[str, float] = {}
+    checks: dict[str, dict] = {}
     for rnd in range(args.rounds):
         for s in samplers:
-            if s == "uniform" and rnd > 0:
+            last = args.rounds - 1 if s != "uniform" else 0
+            if rnd > last:
                 continue
             r = page.benchmark(args.uniform_frames if s == "uniform" else args.frames, s, timeout_s=7200)
             frames_ms[s] += r["framesMs"]
             spp[s] = r["samplesPerPixel"]
+            if rnd == last:
+                checks[s] = compare(page, ref, s)
             print(f"round {rnd + 1}: {s:10s} median {r['medianMs']:9.1f} ms, {r['samplesPerPixel']:.2f} samples/px", flush=True)
     results = []
     for s in samplers:
-        if s != "uniform":
-            page.benchmark(1, s, timeout_s=7200)  # leave this sampler's frame for the snapshot
-        else:
-            page.page.evaluate("(s) => ppoNerf.viewer.setSampler(s)", s)  # nothing to redraw: compare the last frame
         cost = pixel_cost(m, s, spp[s])
         results.append({"sampler": s, "frames": len(frames_ms[s]), "median_ms": median(frames_ms[s]),
-                        "frames_ms": frames_ms[s], "samples_per_pixel": spp[s], **compare(page, ref, s),
+                        "frames_ms": frames_ms[s], "samples_per_pixel": spp[s], **checks[s],
                         "fetches_per_pixel": cost["fetches"], "macs_per_pixel": cost["macs"],
                         "policy_weight_reads_per_pixel": cost["policy_weight_reads"],
                         "at_800x800_60fps": at_800x800_60fps(cost)})
@@ -143,15 +159,16 @@ DRAG_RECORDER = """() => { window.__drag = { timings: [], frames: [], start: nul
   v.on('frame', (f) => __drag.frames.push({ kind: f.kind, scale: f.renderScale, t: performance.now() })); }"""
 
 
-def interactive(browser, srv, n, args) -> dict:
+def interactive(browser, srv, n, args, min_scale) -> dict:
     """The free view at n x n: a scripted drag of --drag-seconds, a mouse move every 16 ms."""
-    frag = f"#scale=1&accum=1&budget={args.budget:g}" + (f"&minscale={args.min_scale:g}" if args.min_scale else "")
+    frag = f"#scale=1&accum=1&budget={args.budget:g}" + (f"&minscale={min_scale:g}" if min_scale else "")
     page = open_viewer(browser, srv.url + "index.html" + frag, viewport=(n, n))
     p = page.page
     try:
         page.wait_ready(7200)
         first = p.evaluate(STATE)
         p.evaluate(DRAG_RECORDER)
+        p.evaluate("() => { document.getElementById('panel').hidden = true; }")  # the drag is on the canvas
         p.evaluate("() => { __drag.start = performance.now(); }")
         p.mouse.move(n * 0.3, n * 0.5)
         p.mouse.down()
@@ -164,13 +181,15 @@ def interactive(browser, srv, n, args) -> dict:
         p.wait_for_timeout(2000)  # the timer queries of the last frames come back
         rec = p.evaluate("() => __drag")
         state = p.evaluate(STATE)
+        state["viewer_min_scale"] = p.evaluate("() => ppoNerf.viewer.settings.minScale")
     finally:
         p.close()
     during = [t for t in rec["timings"] if t["kind"] == "interactive" and rec["start"] <= t["t"]]
     shown = [f["t"] for f in rec["frames"] if f["kind"] == "interactive" and rec["start"] <= f["t"] <= rec["end"]]
     ms = [t["ms"] for t in during]
     med = median(ms)
-    return {"size": [n, n], "budget_ms": args.budget, "drag_seconds": args.drag_seconds, "mouse_moves": moves,
+    return {"size": [n, n], "budget_ms": args.budget, "min_scale": state["viewer_min_scale"],
+            "drag_seconds": args.drag_seconds, "mouse_moves": moves,
             "frames": len(ms), "median_ms": med, "p90_ms": float(np.percentile(ms, 90)) if ms else None,
             "max_ms": max(ms) if ms else None, "clock": during[0]["clock"] if during else None,
             "frames_ms": ms, "scales": [t["scale"] for t in during], "median_scale": median([t["scale"] for t in during]),
@@ -182,7 +201,7 @@ def interactive(browser, srv, n, args) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    src = ap.add_mutually_exclusive_group(required=True)
+    src = ap.add_mutually_exclusive_group()
     src.add_argument("--run", type=Path)
     src.add_argument("--bundle", type=Path)
     ap.add_argument("--size", type=int, default=400, help="frame width = height in pixels")
@@ -192,14 +211,24 @@ def main(argv=None) -> int:
     ap.add_argument("--uniform-frames", type=int, default=1, help="timed frames of the (slow) uniform sampler")
     ap.add_argument("--blocks", default="2:1,2:2,4:1,4:2", help="policy block:dilate variants ('' for none)")
     ap.add_argument("--budget", type=float, default=33.0, help="frame-time budget of the drag, ms")
-    ap.add_argument("--min-scale", type=float, default=None, help="the viewer's minimum scale (default: its own)")
+    ap.add_argument("--min-scales", default="", help="comma-separated minimum scales, one drag each (default: one "
+                    "drag at the viewer's own)")
     ap.add_argument("--drag-seconds", type=float, default=8.0)
     ap.add_argument("--skip", default="", help="comma-separated parts to skip: steady, blocks, drag")
-    ap.add_argument("--gpu", action="store_true", help="Chromium on the GPU (hardware ANGLE), not SwiftShader")
+    ap.add_argument("--gpu", action="store_true", help="Chromium on the GPU (hardware ANGLE), not SwiftShader; "
+                    "refuses to measure where Chromium falls back to SwiftShader")
+    ap.add_argument("--probe", action="store_true", help="print the WebGL renderer Chromium gives a page and exit "
+                    "(status 1 with --gpu where it is SwiftShader)")
     ap.add_argument("--output", type=Path, default=None, help="JSON to write")
     ap.add_argument("--policy-weights", default="auto", choices=["auto", "uniform", "texture"])
     args = ap.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
+    if args.probe:
+        renderer = probe_renderer(args.gpu)
+        print(renderer)
+        return 1 if args.gpu and is_software(renderer) else 0
+    if not (args.run or args.bundle):
+        ap.error("one of --run or --bundle is needed")
 
     tmp = None
     if args.run:
@@ -226,6 +255,9 @@ def main(argv=None) -> int:
         try:
             page.wait_ready(7200)
             st = page.page.evaluate(STATE)
+            if args.gpu and is_software(st["gpu"]):
+                raise SystemExit(f"--gpu: Chromium renders with {st['gpu']}, not a GPU; no numbers written "
+                                 "(try PPO_NERF_ANGLE=vulkan)")
             report.update({"webgl_renderer": st["gpu"], "policy_weights": st["policyWeights"], "timer": st["timer"],
                            "exact_first_frame_ms": st["firstFrameMs"], "exact_ready_ms": st["readyMs"]})
             print(f"{st['gpu']}: first frame {st['firstFrameMs']:.0f} ms after navigation", flush=True)
@@ -236,7 +268,8 @@ def main(argv=None) -> int:
         finally:
             page.page.close()
         if "drag" not in skip:
-            report["interactive"] = interactive(browser, srv, n, args)
+            scales = [float(x) for x in args.min_scales.split(",") if x] or [None]
+            report["interactive"] = [interactive(browser, srv, n, args, ms) for ms in scales]
     print_tables(report)
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)
@@ -267,13 +300,11 @@ def print_tables(r: dict) -> None:
         for x in r["policy_blocks"]:
             print(f"| {x['block']}x{x['block']} | {x['dilate']} | {x['median_ms']:.1f} | {x['over_per_pixel']:.2f} | "
                   f"{x['samples_per_pixel']:.2f} | {x['psnr_vs_pytorch']:.1f} dB |")
-    if "interactive" in r:
-        x = r["interactive"]
-        print(f"\ndrag: {x['frames']} frames, median {x['median_ms']} ms ({x['clock']}), p90 {x['p90_ms']}, "
-              f"scale {x['median_scale']}, interval {x['median_interval_ms']} ms, within 1.5x budget: "
+    for x in r.get("interactive", []):
+        print(f"\ndrag, min scale {x['min_scale']}: {x['frames']} frames, median {x['median_ms']} ms ({x['clock']}), "
+              f"p90 {x['p90_ms']}, scale {x['median_scale']}, interval {x['median_interval_ms']} ms, within 1.5x budget: "
               f"{x['within_1_5x_budget']}; free view first frame {x['free_view_first_frame_ms']:.0f} ms, "
               f"ready {x['free_view_ready_ms']:.0f} ms")
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -250,16 +250,19 @@ def test_context_loss_and_restore(bundle, server, browser):
         assert p.evaluate("() => ppoNerf.timer") == "wall"
         before = page.snapshot_png()
         frames = p.evaluate("() => ppoNerf.frames")
-        p.evaluate("""async () => {
+        p.evaluate("""async (ms) => {
           const v = ppoNerf.viewer;
           const ext = v.gl.getExtension('WEBGL_lose_context');
+          const within = (promise, what) => Promise.race([promise, new Promise((_, no) => setTimeout(() => no(new Error(what)), ms))]);
           const lost = new Promise((r) => v.on('contextlost', r));
           ext.loseContext();
-          await lost;
+          await within(lost, 'no contextlost');
+          // restoring from within the lost event's dispatch is refused: Chrome allows it once the event is handled
+          await new Promise((r) => setTimeout(r, 0));
           const restored = new Promise((r) => v.on('contextrestored', r));
           ext.restoreContext();
-          await restored;
-        }""")
+          await within(restored, 'no contextrestored');
+        }""", TIMEOUT * 1000)
         p.wait_for_function(f"() => ppoNerf.frames > {frames} && ppoNerf.accumulated === 1", timeout=TIMEOUT * 1000)
         after = page.snapshot_png()
         assert p.evaluate("() => ppoNerf.error") is None

@@ -203,6 +203,23 @@ export class Scheduler {
     if (frame) this.host.sppDone({ ...frame.tag, samplesPerPixel: meanAlpha(frame) });
   }
 
+  /** n whole full-resolution frames, each waited for, after what is in flight and a warm-up: their times, ms. */
+  async benchmark(n) {
+    this.paused = true;
+    try {
+      while (this.batch) await new Promise((r) => requestAnimationFrame(r)); // the loop finishes what is in flight
+      this.warmUp();
+      const framesMs = [];
+      for (let i = 0; i < n; i++) {
+        framesMs.push(this.drawNow());
+        await new Promise((r) => setTimeout(r, 0));
+      }
+      return framesMs;
+    } finally {
+      this.paused = false;
+    }
+  }
+
   frameOpts() {
     const set = this.host.settings;
     return { block: this.host.sampler === "ppo" ? set.block : 1, dilate: set.dilate, jitter: jitter(0) };

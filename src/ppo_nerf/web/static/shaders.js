@@ -21,9 +21,20 @@ export function marchFS(manifest, mode, hashWidth) {
   const ert = mode !== "uniform" && s.early_termination > 0;
   let gather = "";
   if (mode === "ppo") {
+    // the neighbours' intervals lie on other rays: on this one, keep those in occupied cells only, as the policy
+    // pass's own gate does (an empty cell's density is what the grid exists to skip)
     gather = `
   uint words[8];
-  maskAt(ivec2(gl_FragCoord.xy), words);`;
+  maskAt(ivec2(gl_FragCoord.xy), words);
+  if (uDilate > 0) {
+    for (int i = 0; i < NBINS; i++) {
+      uint bit = 1u << uint(i & 31);
+      if ((words[i >> 5] & bit) == 0u) continue;
+      float t0 = max(nf.x + float(i) * step, nf.x);
+      float t1 = min(nf.x + float(i) * step + step, nf.y);
+      if (!(t1 > t0) ${s.ppo.occupancy_gate ? "|| gridAt(o + d * (0.5 * (t0 + t1))).r < 0.5" : ""}) words[i >> 5] &= ~bit;
+    }
+  }`;
   } else if (mode === "occupancy") {
     gather = `
   uint words[8] = uint[8](0u, 0u, 0u, 0u, 0u, 0u, 0u, 0u);
@@ -83,7 +94,7 @@ ${ert ? `    if (T < ${glslFloat(s.early_termination)}) break;` : ""}
 /** The PPO mask of a pixel. With the policy run once per block of uMaskBlock^2 pixels, a pixel's own block's mask
  * misses what its ray meets and the block's centre ray does not (silhouettes, depth steps): uDilate 1 ORs the
  * 3x3 blocks around it, 2 also widens every selected run by one interval each way (bins of neighbouring rays
- * start at other depths). */
+ * start at other depths). The marching pass then drops what this pixel's own grid cells exclude. */
 function maskCode(words) {
   return `
 uniform usampler2D uMask0;

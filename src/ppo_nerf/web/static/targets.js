@@ -163,3 +163,19 @@ export class FrameTargets {
     gl.deleteVertexArray(this.vao);
   }
 }
+
+/** A PNG data URL of an RGBA frame from a read-back (bottom row first), opaque. */
+export function framePng(f) {
+  const c = document.createElement("canvas");
+  c.width = f.width;
+  c.height = f.height;
+  const ctx = c.getContext("2d");
+  const img = ctx.createImageData(f.width, f.height);
+  const row = f.width * 4;
+  for (let y = 0; y < f.height; y++) { // GL rows go bottom-up
+    img.data.set(f.pixels.subarray((f.height - 1 - y) * row, (f.height - y) * row), y * row);
+  }
+  for (let i = 3; i < img.data.length; i += 4) img.data[i] = 255;
+  ctx.putImageData(img, 0, 0);
+  return c.toDataURL("image/png");
+}

@@ -16,7 +16,7 @@ import { createContext, ViewerError } from "./gl.js";
 import { fetchManifest, fetchWeights, Tensors } from "./loader.js";
 import { Renderer } from "./renderer.js";
 import { Scheduler } from "./scheduler.js";
-import { FrameTargets } from "./targets.js";
+import { FrameTargets, framePng } from "./targets.js";
 import { GpuTimer, meanAlpha, PixelReadback } from "./timing.js";
 
 export const DEFAULTS = {
@@ -295,48 +295,22 @@ export class Viewer extends EventTarget {
   zoom(factor) { this.controls.zoom(factor); this.cameraMoved(); }
 
   /** PNG data URL of the frame on screen at its native size (synchronous: a read-back on request only). */
-  snapshot() {
-    const f = this.targets.readShown();
-    const c = document.createElement("canvas");
-    c.width = f.width;
-    c.height = f.height;
-    const ctx = c.getContext("2d");
-    const img = ctx.createImageData(f.width, f.height);
-    const row = f.width * 4;
-    for (let y = 0; y < f.height; y++) { // GL rows go bottom-up
-      img.data.set(f.pixels.subarray((f.height - 1 - y) * row, (f.height - y) * row), y * row);
-    }
-    for (let i = 3; i < img.data.length; i += 4) img.data[i] = 255;
-    ctx.putImageData(img, 0, 0);
-    return c.toDataURL("image/png");
-  }
+  snapshot() { return framePng(this.targets.readShown()); }
 
   /** Renders n full-resolution frames, each waited for; resolves to {medianMs, meanMs, framesMs, samplesPerPixel, ...}. */
   async benchmark(n = 10, sampler = null) {
     if (sampler) this.setSampler(sampler);
-    const sch = this.scheduler;
-    sch.paused = true;
-    try {
-      while (sch.batch) await new Promise((r) => requestAnimationFrame(r)); // the loop finishes what is in flight
-      sch.warmUp();
-      const framesMs = [];
-      for (let i = 0; i < n; i++) {
-        framesMs.push(sch.drawNow());
-        await new Promise((r) => setTimeout(r, 0));
-      }
-      this.present();
-      const full = this.fullSize();
-      this.last = full;
-      this.samplesPerPixel = meanAlpha(this.targets.readShown());
-      const sorted = [...framesMs].sort((a, b) => a - b);
-      const mid = sorted.length >> 1;
-      const medianMs = sorted.length % 2 ? sorted[mid] : 0.5 * (sorted[mid - 1] + sorted[mid]);
-      this.emit("stats", this.stats);
-      return { sampler: this.sampler, medianMs, meanMs: framesMs.reduce((a, b) => a + b, 0) / n, framesMs,
-        samplesPerPixel: this.samplesPerPixel, width: full.width, height: full.height };
-    } finally {
-      sch.paused = false;
-    }
+    const framesMs = await this.scheduler.benchmark(n);
+    this.present();
+    const full = this.fullSize();
+    this.last = full;
+    this.samplesPerPixel = meanAlpha(this.targets.readShown());
+    const sorted = [...framesMs].sort((a, b) => a - b);
+    const mid = sorted.length >> 1;
+    const medianMs = sorted.length % 2 ? sorted[mid] : 0.5 * (sorted[mid - 1] + sorted[mid]);
+    this.emit("stats", this.stats);
+    return { sampler: this.sampler, medianMs, meanMs: framesMs.reduce((a, b) => a + b, 0) / n, framesMs,
+      samplesPerPixel: this.samplesPerPixel, width: full.width, height: full.height };
   }
 
   /** Swaps in new weights (a live bundle's next export); throws, keeping the old ones, where they cannot show. */
