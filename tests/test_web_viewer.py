@@ -308,10 +308,14 @@ def test_embed_page_with_two_viewers(bundle, server, browser):
         })""")
         ca, cb = p.evaluate("() => [viewers.a.getCamera().c2w, viewers.b.getCamera().c2w]")
         assert np.allclose(ca, cb)
-        # transparent: the page's own background shows where the scene is empty
-        corner = p.evaluate("""() => { const c = document.createElement('canvas'); c.width = c.height = 1;
-          const ctx = c.getContext('2d'); ctx.drawImage(document.getElementById('a'), 0, 0, 1, 1, 0, 0, 1, 1);
-          return Array.from(ctx.getImageData(0, 0, 1, 1).data); }""")
-        assert corner[3] < 10, corner  # the canvas's own alpha: nothing drawn there
+        # transparent: premultiplied colour with the scene's opacity as alpha, so the page shows where it is empty
+        pixels = p.evaluate("""() => [viewers.a, viewers.b].map((v) => {
+          const gl = v.gl, w = gl.drawingBufferWidth, h = gl.drawingBufferHeight, px = new Uint8Array(w * h * 4);
+          gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+          gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, px);
+          return Array.from(px); })""")
+        a, b = (np.array(x).reshape(-1, 4) for x in pixels)
+        assert a[:, 3].min() < 128 and (a[:, :3] <= a[:, 3:] + 1).all()
+        assert (b[:, 3] == 255).all()
     finally:
         p.close()
