@@ -27,6 +27,10 @@ TIMEOUT = 240.0
 
 
 MIN_PSNR = 35.0
+"""Browser vs PyTorch, both precisions. q8 decodes to the same float16 table on both sides (checked exactly by
+test_loader_decodes_like_pytorch), so it adds no error here: measured 120 dB (identical frames) for q8 and f16
+on the tiny run in every mode, and 62.9-79.9 dB for lego's q8 bundle (f16 bundles: 56-81 dB, docs/web.md).
+What remains is the GPU's float arithmetic, which can flip a PPO interval at the threshold: f16's margin."""
 
 
 @pytest.fixture(scope="module")
