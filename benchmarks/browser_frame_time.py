@@ -137,13 +137,13 @@ def steady(page, m, ref, samplers, args) -> list[dict]:
 def blocks(page, ref, variants, args) -> list[dict]:
     """The policy per block, alternating with the per-pixel policy in each round."""
     out = {v: {"frames_ms": []} for v in [(1, 0)] + variants}
-    for rnd in range(args.rounds):
+    for rnd in range(args.block_rounds):
         for b, d in out:
             page.page.evaluate("([b, d]) => ppoNerf.viewer.setPolicyBlock(b, d)", [b, d])
-            r = page.benchmark(args.frames, "ppo", timeout_s=7200)
+            r = page.benchmark(args.block_frames, "ppo", timeout_s=7200)
             out[(b, d)]["frames_ms"] += r["framesMs"]
             out[(b, d)]["samples_per_pixel"] = r["samplesPerPixel"]
-            if rnd == args.rounds - 1:
+            if rnd == args.block_rounds - 1:
                 out[(b, d)].update(compare(page, ref, "ppo"))
             print(f"round {rnd + 1}: ppo block {b} dilate {d}: median {r['medianMs']:9.1f} ms, "
                   f"{r['samplesPerPixel']:.2f} samples/px", flush=True)
@@ -186,12 +186,14 @@ def interactive(browser, srv, n, args, min_scale) -> dict:
         p.close()
     during = [t for t in rec["timings"] if t["kind"] == "interactive" and rec["start"] <= t["t"]]
     shown = [f["t"] for f in rec["frames"] if f["kind"] == "interactive" and rec["start"] <= f["t"] <= rec["end"]]
+    print(f"drag: {len(shown)} frames shown in {(rec['end'] - rec['start']) / 1000:.1f} s, {len(during)} timed", flush=True)
     ms = [t["ms"] for t in during]
     med = median(ms)
     return {"size": [n, n], "budget_ms": args.budget, "min_scale": state["viewer_min_scale"],
             "drag_seconds": args.drag_seconds, "mouse_moves": moves,
             "frames": len(ms), "median_ms": med, "p90_ms": float(np.percentile(ms, 90)) if ms else None,
             "max_ms": max(ms) if ms else None, "clock": during[0]["clock"] if during else None,
+            "median_wall_ms": median([t["wallMs"] for t in during]),
             "frames_ms": ms, "scales": [t["scale"] for t in during], "median_scale": median([t["scale"] for t in during]),
             "median_interval_ms": median(list(np.diff(shown))) if len(shown) > 1 else None,
             "viewer_interactive_ms": state["interactiveMs"], "over_budget_at_min_scale": state["overBudget"],
@@ -210,6 +212,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=2, help="rounds over the samplers (uniform: first round only)")
     ap.add_argument("--uniform-frames", type=int, default=1, help="timed frames of the (slow) uniform sampler")
     ap.add_argument("--blocks", default="2:1,2:2,4:1,4:2", help="policy block:dilate variants ('' for none)")
+    ap.add_argument("--block-frames", type=int, default=2, help="timed frames per block variant and round")
+    ap.add_argument("--block-rounds", type=int, default=1, help="rounds over the block variants (with 1x1 in each)")
     ap.add_argument("--budget", type=float, default=33.0, help="frame-time budget of the drag, ms")
     ap.add_argument("--min-scales", default="", help="comma-separated minimum scales, one drag each (default: one "
                     "drag at the viewer's own)")
@@ -302,7 +306,7 @@ def print_tables(r: dict) -> None:
                   f"{x['samples_per_pixel']:.2f} | {x['psnr_vs_pytorch']:.1f} dB |")
     for x in r.get("interactive", []):
         print(f"\ndrag, min scale {x['min_scale']}: {x['frames']} frames, median {x['median_ms']} ms ({x['clock']}), "
-              f"p90 {x['p90_ms']}, scale {x['median_scale']}, interval {x['median_interval_ms']} ms, within 1.5x budget: "
+              f"p90 {x['p90_ms']}, wall {x['median_wall_ms']}, scale {x['median_scale']}, interval {x['median_interval_ms']} ms, within 1.5x budget: "
               f"{x['within_1_5x_budget']}; free view first frame {x['free_view_first_frame_ms']:.0f} ms, "
               f"ready {x['free_view_ready_ms']:.0f} ms")
 

@@ -26,18 +26,24 @@ def run_js(body: str):
 
 def test_scale_holds_the_budget_and_clamps_at_the_minimum():
     out = run_js("""
-      const fit = B.chooseScale({ costPerPx: 1e-4, fullPixels: 400 * 400, budgetMs: 4, minScale: 0.05 });
-      const cheap = B.chooseScale({ costPerPx: 1e-6, fullPixels: 400 * 400, budgetMs: 33, minScale: 0.05 });
+      const per = (b) => ({ a: 0, b });
+      const fit = B.chooseScale({ cost: per(1e-4), fullPixels: 400 * 400, budgetMs: 4, minScale: 0.05 });
+      const cheap = B.chooseScale({ cost: per(1e-6), fullPixels: 400 * 400, budgetMs: 33, minScale: 0.05 });
       // SwiftShader: ~0.13 ms per pixel, even 5 % of 400x400 is over a 33 ms budget
-      const slow = B.chooseScale({ costPerPx: 0.13, fullPixels: 400 * 400, budgetMs: 33, minScale: 0.05 });
-      const unknown = B.chooseScale({ costPerPx: null, fullPixels: 100, budgetMs: 33, minScale: 0.1 });
-      const sticky = B.chooseScale({ costPerPx: 1e-4, fullPixels: 400 * 400, budgetMs: 4, minScale: 0.05, current: 0.52 });
-      return { fit, cheap, slow, unknown, sticky };
+      const slow = B.chooseScale({ cost: per(0.13), fullPixels: 400 * 400, budgetMs: 33, minScale: 0.05 });
+      // a fixed cost per frame over the budget: no scale holds it
+      const fixed = B.chooseScale({ cost: { a: 40, b: 1e-9 }, fullPixels: 400 * 400, budgetMs: 33, minScale: 0.05 });
+      const part = B.chooseScale({ cost: { a: 17, b: 1e-4 }, fullPixels: 400 * 400, budgetMs: 33, minScale: 0.05 });
+      const unknown = B.chooseScale({ cost: null, fullPixels: 100, budgetMs: 33, minScale: 0.1 });
+      const sticky = B.chooseScale({ cost: per(1e-4), fullPixels: 400 * 400, budgetMs: 4, minScale: 0.05, current: 0.52 });
+      return { fit, cheap, slow, fixed, part, unknown, sticky };
     """)
     assert out["fit"]["scale"] == pytest.approx(0.5) and not out["fit"]["overBudget"]
     assert out["fit"]["predictedMs"] == pytest.approx(4.0)
     assert out["cheap"]["scale"] == 1 and not out["cheap"]["overBudget"]
     assert out["slow"]["scale"] == 0.05 and out["slow"]["overBudget"]
+    assert out["fixed"]["scale"] == 0.05 and out["fixed"]["overBudget"]
+    assert out["part"]["scale"] == pytest.approx(1.0)  # 17 + 16 ms
     assert out["unknown"]["scale"] == 0.1
     assert out["sticky"]["scale"] == 0.52  # within the hysteresis: no change
 
@@ -48,13 +54,27 @@ def test_cost_model_learns_each_pass():
       c.observe([{ key: "ppo/policy", px: 100 }], 10);                      // 0.1 ms per block
       c.observe([{ key: "ppo/policy", px: 100 }, { key: "ppo/march", px: 400 }], 30); // march takes the rest
       const first = { policy: c.estimate("ppo/policy"), march: c.estimate("ppo/march") };
-      c.observe([{ key: "ppo/march", px: 400 }], 40);                        // twice the estimate: halfway there
-      return { first, march: c.estimate("ppo/march"), frame: B.frameCostPerPx(c, "ppo", 2), none: B.frameCostPerPx(c, "uniform", 1) };
+      c.observe([{ key: "ppo/march", px: 400 }], 40);   // twice the estimate: up at once
+      const up = c.estimate("ppo/march");
+      c.observe([{ key: "ppo/march", px: 400 }], 20);   // half of it: a quarter of the way down
+      const f = new B.FrameModel();
+      const none = B.frameCost(f, c, "uniform", 1);
+      const passes = B.frameCost(f, c, "ppo", 2);
+      // SwiftShader-like: 100 px in 300 ms, 40000 px in 70 s
+      f.observe("ppo/2", 100, 300);
+      f.observe("ppo/2", 40000, 70000);
+      const frames = B.frameCost(f, c, "ppo", 2);
+      f.observe("occupancy/1", 400, 40);
+      return { first, up, down: c.estimate("ppo/march"), none, passes, frames, one: B.frameCost(f, c, "occupancy", 1),
+        over: B.chooseScale({ cost: frames, fullPixels: 40000, budgetMs: 33, minScale: 0.05 }) };
     """)
     assert out["first"]["policy"] == pytest.approx(0.1) and out["first"]["march"] == pytest.approx(0.05)
-    assert out["march"] == pytest.approx(0.075)
-    assert out["frame"] == pytest.approx(0.075 + 0.1 / 4)
+    assert out["up"] == pytest.approx(0.1) and out["down"] == pytest.approx(0.0875)
     assert out["none"] is None
+    assert out["passes"] == {"a": 0, "b": pytest.approx(0.0875 + 0.1 / 4)}
+    assert out["frames"]["a"] == pytest.approx(300 - 100 * 69700 / 39900) and out["frames"]["b"] == pytest.approx(69700 / 39900)
+    assert out["one"] == {"a": 0, "b": pytest.approx(0.1)}
+    assert out["over"]["overBudget"] and out["over"]["scale"] == 0.05
 
 
 def test_frames_are_tiles_and_batches_hold_the_budget():

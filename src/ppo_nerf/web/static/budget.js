@@ -1,5 +1,5 @@
 // The frame-time budget, as arithmetic with no WebGL in it (tests/test_web_budget.py runs it under node):
-// what a pixel of each pass costs on this GPU, the render scale that fits the budget while the camera moves,
+// what a pixel of each pass and a whole frame cost on this GPU, the render scale that fits the budget while the camera moves,
 // the tiles a frame is drawn in, how many of them one animation frame submits, and the jitter of
 // accumulated frames.
 
@@ -51,8 +51,45 @@ export class CostModel {
       return;
     }
     if (known <= 0) return;
-    const ratio = 1 + 0.5 * (t / known - 1);
+    // up at once, down slowly: tiles differ (background rows are cheap), and an estimate that a run of cheap
+    // tiles pulled down would let the next batch of expensive ones run far over the budget
+    const r = t / known;
+    const ratio = r > 1 ? r : 1 + 0.25 * (r - 1);
     for (const key of px.keys()) this.msPerPx.set(key, this.estimate(key) * ratio);
+  }
+}
+
+/**
+ * Whole frames of one sampler mode (and policy block): ms = a + b * pixels, least squares over the last frames.
+ * The fixed part a is what makes a slow GPU over budget at any scale: draw calls, passes over the canvas, and
+ * on a CPU (SwiftShader) a tiny frame that one thread draws while a large one keeps every core busy.
+ */
+export class FrameModel {
+  constructor(n = 24) {
+    this.n = n;
+    this.samples = new Map(); // key -> [[pixels, ms]]
+  }
+
+  observe(key, pixels, ms) {
+    const s = this.samples.get(key) ?? [];
+    s.push([pixels, ms]);
+    if (s.length > this.n) s.shift();
+    this.samples.set(key, s);
+  }
+
+  /** { a, b } of `key`, or null before its first frame. One frame size only: all of it per pixel (a = 0). */
+  fit(key) {
+    const s = this.samples.get(key);
+    if (!s || !s.length) return null;
+    const n = s.length;
+    const mx = s.reduce((acc, [x]) => acc + x, 0) / n;
+    const my = s.reduce((acc, [, y]) => acc + y, 0) / n;
+    const sxx = s.reduce((acc, [x]) => acc + (x - mx) ** 2, 0);
+    if (sxx <= 1e-9 * mx * mx * n) return { a: 0, b: my / Math.max(mx, 1) };
+    const b = s.reduce((acc, [x, y]) => acc + (x - mx) * (y - my), 0) / sxx;
+    if (b <= 0) return { a: 0, b: my / Math.max(mx, 1) }; // noise larger than the trend: no fixed part
+    const a = my - b * mx;
+    return a >= 0 ? { a, b } : { a: 0, b: s.reduce((acc, [x, y]) => acc + x * y, 0) / s.reduce((acc, [x]) => acc + x * x, 0) };
   }
 }
 
@@ -106,27 +143,31 @@ export function takeBatch(draws, from, costs, budgetMs) {
   return { end: i, estimateMs };
 }
 
-/** Estimated ms per full-resolution pixel of a frame of `mode` (null while a pass of it was never timed). */
-export function frameCostPerPx(costs, mode, block) {
+/** Predicted ms of a frame of `mode` as a function of its pixel count, { a, b } (ms = a + b * pixels): from whole
+ * frames where some were finished, else from the passes' costs per pixel; null while nothing is known. */
+export function frameCost(frames, costs, mode, block) {
+  const fit = frames.fit(`${mode}/${block}`);
+  if (fit) return fit;
   const march = costs.estimate(`${mode}/march`);
   if (march === null) return null;
-  if (mode !== "ppo") return march;
+  if (mode !== "ppo") return { a: 0, b: march };
   const policy = costs.estimate("ppo/policy");
-  return policy === null ? null : march + policy / (block * block);
+  return policy === null ? null : { a: 0, b: march + policy / (block * block) };
 }
 
 /**
- * The render scale (of the full-resolution frame's sides) that holds the budget while the camera moves:
- * frame cost goes with the pixel count, i.e. the scale squared. Clamped to [minScale, 1]: overBudget says
- * that even minScale is predicted over budget (or that nothing is known yet, where minScale is the safe guess).
+ * The render scale (of the full-resolution frame's sides) that holds the budget while the camera moves: the
+ * pixel count goes with the scale squared. Clamped to [minScale, 1]: overBudget says that even minScale is
+ * predicted over budget (nothing known yet: minScale, the safe guess).
  */
-export function chooseScale({ costPerPx, fullPixels, budgetMs, minScale, current = null }) {
-  if (costPerPx === null) return { scale: minScale, overBudget: false, predictedMs: null };
-  let scale = Math.sqrt(budgetMs / (costPerPx * fullPixels));
+export function chooseScale({ cost, fullPixels, budgetMs, minScale, current = null }) {
+  if (cost === null) return { scale: minScale, overBudget: false, predictedMs: null };
+  const room = budgetMs - cost.a;
+  let scale = room > 0 ? Math.sqrt(room / (Math.max(cost.b, 1e-12) * fullPixels)) : 0;
   const overBudget = scale < minScale;
   scale = Math.min(1, Math.max(minScale, scale));
   if (current !== null && Math.abs(scale - current) < SCALE_HYSTERESIS * current) scale = current;
-  return { scale, overBudget, predictedMs: costPerPx * fullPixels * scale * scale };
+  return { scale, overBudget, predictedMs: cost.a + cost.b * fullPixels * scale * scale };
 }
 
 /** Pixel size of a frame at `scale` of width x height (at least 1 x 1). */

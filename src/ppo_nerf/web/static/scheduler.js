@@ -9,9 +9,10 @@
 // then a fence. Nothing waits for the GPU: the next animation frame looks at the fence and submits more only
 // once it is signalled, so one budget's worth of work is queued at a time and a long refinement never holds
 // up the next camera move by more than that. Batches are timed with GPU timer queries where the GPU has them,
-// else from submission to the fence (to within an animation frame).
+// else from submission to the fence. Between animation frames the fence is also polled every few ms
+// (host.pollSoon), so a batch that ends early is followed at once, not at the next animation frame.
 
-import { chooseScale, CostModel, frameCostPerPx, jitter, MedianWindow, planFrame, scaledSize, takeBatch } from "./budget.js";
+import { chooseScale, CostModel, frameCost, FrameModel, jitter, MedianWindow, planFrame, scaledSize, takeBatch } from "./budget.js";
 import { Fence, meanAlpha } from "./timing.js";
 
 /** A moved camera counts as still after this long without a move: a refinement started between two pointer
@@ -25,11 +26,12 @@ export class Scheduler {
    * host: { gl, renderer, targets, timer (GpuTimer or null), readback (PixelReadback), settings: { budgetMs,
    * minScale, accumulate, block, dilate, preview }, version (changes whenever the image is stale), sampler,
    * fullSize() -> { width, height }, camera(width, height) -> pinhole camera, frameDone(info), frameTimed(info),
-   * sppDone(info) }
+   * sppDone(info), pollSoon() (tick() again shortly) }
    */
   constructor(host) {
     this.host = host;
-    this.costs = new CostModel();        // survives resets: the GPU is the same
+    this.costs = new CostModel();        // per pass, for tiles and batches; survives resets (the GPU is the same)
+    this.frameModel = new FrameModel();  // per whole frame, for the interactive scale
     this.interactive = new MedianWindow(15); // ms of the last interactive frames
     this.job = null;          // the frame being drawn (see newJob)
     this.batch = null;        // the draws in flight: { job, parts, fence, submitMs }
@@ -106,7 +108,7 @@ export class Scheduler {
     const full = host.fullSize();
     let scale = 1;
     if (kind === "interactive") {
-      const c = chooseScale({ costPerPx: frameCostPerPx(this.costs, mode, set.block), fullPixels: full.width * full.height,
+      const c = chooseScale({ cost: frameCost(this.frameModel, this.costs, mode, set.block), fullPixels: full.width * full.height,
         budgetMs: set.budgetMs, minScale: Math.min(set.minScale, 1), current: this.scale });
       this.scale = c.scale;
       this.overBudget = c.overBudget;
@@ -135,6 +137,7 @@ export class Scheduler {
     job.next = end;
     batch.fence = new Fence(host.gl);
     this.batch = batch;
+    host.pollSoon();
   }
 
   finishBatch(now) {
@@ -179,6 +182,7 @@ export class Scheduler {
     const ms = gpu ? job.gpuMs : job.wallMs;
     this.lastFrameMs = ms;
     if (job.kind === "interactive") this.interactive.push(ms);
+    this.frameModel.observe(`${job.mode}/${job.opts.block}`, job.width * job.height, ms);
     this.host.frameTimed({ kind: job.kind, ms, clock: gpu ? "gpu" : "wall", wallMs: job.wallMs, scale: job.scale,
       width: job.width, height: job.height, draws: job.draws.length });
   }

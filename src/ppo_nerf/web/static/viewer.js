@@ -70,6 +70,7 @@ export class Viewer extends EventTarget {
     this.heat = !!o.heatmap;
     this.version = 0;         // bumped whenever the image on screen goes stale
     this.lost = false;        // the WebGL context is lost (until restored)
+    this.polling = false;     // pollSoon() has a timer pending
     this.destroyed = false;
     this.isReady = false;
     this.error = null;
@@ -164,15 +165,38 @@ export class Viewer extends EventTarget {
 
   loop() {
     if (this.destroyed || this.error) return;
-    if (!this.lost && this.renderer) {
-      try {
-        this.scheduler.tick();
-      } catch (e) {
-        this.fail(e instanceof ViewerError ? e : new ViewerError(`render failed: ${e.message}`));
+    this.tick();
+    requestAnimationFrame(() => this.loop());
+  }
+
+  tick() {
+    if (this.destroyed || this.error || this.lost || !this.renderer) return;
+    try {
+      this.scheduler.tick();
+    } catch (e) {
+      this.fail(e instanceof ViewerError ? e : new ViewerError(`render failed: ${e.message}`));
+    }
+  }
+
+  /** Polls the batch in flight every 2 ms until it is done (fence queries do not block: WebGL answers them from
+   * what it last heard from the GPU), then lets the scheduler go on without waiting for an animation frame. */
+  pollSoon() {
+    if (this.polling) return;
+    this.polling = true;
+    const poll = () => {
+      const batch = this.scheduler.batch;
+      if (!batch || this.lost || this.destroyed) {
+        this.polling = false;
         return;
       }
-    }
-    requestAnimationFrame(() => this.loop());
+      if (batch.fence.done()) {
+        this.polling = false;
+        this.tick();
+        return;
+      }
+      setTimeout(poll, 2);
+    };
+    setTimeout(poll, 2);
   }
 
   invalidate() { this.version++; }
