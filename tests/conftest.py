@@ -73,3 +73,15 @@ def tiny_ppo_run(tiny_scene, tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("ppo_run")
     train(shrink_config("ppo-nerf", tiny_scene, 60), run, quiet=True)
     return run
+
+
+@pytest.fixture(scope="session")
+def tiny_bundles(tiny_ppo_run, tmp_path_factory) -> dict:
+    """``tiny_ppo_run`` exported once per session at each precision: {"q8": BUNDLE, "f16": BUNDLE}. Copy one
+    before breaking it."""
+    from ppo_nerf.web.export import PRECISIONS, export_run
+
+    out = tmp_path_factory.mktemp("bundles")
+    for precision in PRECISIONS:
+        export_run(tiny_ppo_run, out / precision, precision=precision)
+    return {precision: out / precision for precision in PRECISIONS}

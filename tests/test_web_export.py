@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from ppo_nerf.cli import main
+from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import single_camera
 from ppo_nerf.eval.render import render_view
@@ -25,18 +26,14 @@ scale renders at 66 dB, one shifted by a row at 57 dB, a zero table at 46 dB; 80
 
 
 @pytest.fixture(scope="module")
-def bundle(tiny_ppo_run, tmp_path_factory):
+def bundle(tiny_bundles):
     """The default export: q8."""
-    out = tmp_path_factory.mktemp("bundle") / "b"
-    export_run(tiny_ppo_run, out)
-    return out
+    return tiny_bundles["q8"]
 
 
 @pytest.fixture(scope="module")
-def bundle_f16(tiny_ppo_run, tmp_path_factory):
-    out = tmp_path_factory.mktemp("bundle") / "f16"
-    export_run(tiny_ppo_run, out, precision="f16")
-    return out
+def bundle_f16(tiny_bundles):
+    return tiny_bundles["f16"]
 
 
 def strings(obj):
@@ -251,6 +248,9 @@ def test_cli_export_and_errors(tiny_ppo_run, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["export", "--run", str(tiny_ppo_run), "--output", str(tmp_path / "c"), "--precision", "q4"])
     assert "invalid choice: 'q4'" in capsys.readouterr().err
+    with pytest.raises(PPONeRFError, match="--precision must be one of q8, f16, got 'q4'"):
+        export_run(tiny_ppo_run, tmp_path / "d", precision="q4")
+    assert not (tmp_path / "d").exists()
     assert main(["export", "--run", str(tmp_path / "nope"), "--output", str(tmp_path / "c")]) == 2
     assert "run folder not found" in capsys.readouterr().err
     assert main(["view", "--bundle", str(tmp_path / "nope")]) == 2

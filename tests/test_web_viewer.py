@@ -17,7 +17,6 @@ from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import single_camera
 from ppo_nerf.eval.render import render_view
 from ppo_nerf.web.bundle import decode_tensors, load_bundle, read_manifest, read_tensors
-from ppo_nerf.web.export import export_run
 from ppo_nerf.web.headless import browser_unavailable_reason, camera_hash, launch_another, open_browser, open_viewer
 from ppo_nerf.web.server import BundleServer
 
@@ -34,18 +33,14 @@ What remains is the GPU's float arithmetic, which can flip a PPO interval at the
 
 
 @pytest.fixture(scope="module")
-def bundle(tiny_ppo_run, tmp_path_factory):
+def bundle(tiny_bundles):
     """The default export: q8."""
-    out = tmp_path_factory.mktemp("web") / "bundle"
-    export_run(tiny_ppo_run, out)
-    return out
+    return tiny_bundles["q8"]
 
 
 @pytest.fixture(scope="module")
-def bundle_f16(tiny_ppo_run, tmp_path_factory):
-    out = tmp_path_factory.mktemp("web") / "bundle-f16"
-    export_run(tiny_ppo_run, out, precision="f16")
-    return out
+def bundle_f16(tiny_bundles):
+    return tiny_bundles["f16"]
 
 
 @pytest.fixture(scope="module")

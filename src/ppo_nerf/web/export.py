@@ -141,8 +141,7 @@ def _grid_entry(grid: OccupancyGridSampler, w: _Writer, with_alpha: bool) -> dic
 def build_bundle_tensors(model: NGPModel, early_termination: float,
                          precision: str = DEFAULT_PRECISION) -> tuple[dict, dict, _Writer]:
     """The manifest's `field` and `sampler` sections and the tensors they name."""
-    if precision not in PRECISIONS:
-        raise PPONeRFError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    _check_precision(precision)
     field = model.field
     fc = field.cfg
     lay = field.encoding.layout
@@ -236,6 +235,11 @@ def bundle_manifest(path: Path) -> Optional[dict]:
     return m if isinstance(m, dict) and m.get("format") == FORMAT else None
 
 
+def _check_precision(precision: str) -> None:
+    if precision not in PRECISIONS:
+        raise PPONeRFError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+
+
 def _check_output(output: Path) -> None:
     if output.exists() and not output.is_dir():
         raise PPONeRFError(f"{output}: exists and is not a folder")
@@ -261,6 +265,7 @@ def export_model(model: NGPModel, info: dict, background, output: Path, step: in
     """Write a bundle for an in-memory model (``train --view`` re-exports this way while training).
     ``source`` is published as is: put no local path in it unless the user asked for one."""
     output = Path(output)
+    _check_precision(precision)
     _check_output(output)
     output.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
