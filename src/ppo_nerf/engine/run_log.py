@@ -30,3 +30,16 @@ class RunLog:
     def close(self) -> None:
         self.writer.close()
         self.file.close()
+
+
+class NullLog:
+    """What ranks other than 0 log to under data-parallel training: nothing (rank 0 writes the run)."""
+
+    def line(self, record: dict) -> None:
+        pass
+
+    def scalars(self, record: dict, step: int, prefix: str = "train") -> None:
+        pass
+
+    def close(self) -> None:
+        pass

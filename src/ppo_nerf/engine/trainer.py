@@ -3,6 +3,9 @@
 Read top to bottom: setup (or resume), then one step (learning rate, rays, render, loss, Adam,
 sampler hook, batch resize), then logging, validation and checkpoints; last, how the run ended.
 
+Under ``torchrun`` every rank runs this same loop on its own rays and DistributedDataParallel keeps
+the field one model (engine/distributed.py says what is shared how); rank 0 writes the run folder.
+
 A run ends when its budget is spent (steps or seconds), on SIGINT/SIGTERM (after the current
 step, with a checkpoint: `ppo-nerf train --resume RUN` continues exactly there), or after too
 many non-finite losses or gradients in a row (each one skips its step; the checkpoints before are
@@ -26,12 +29,13 @@ from ppo_nerf.checkpoints import latest_good_checkpoint, save_checkpoint
 from ppo_nerf.configs import RunConfig
 from ppo_nerf.data.dataset import SceneDataset, load_dataset
 from ppo_nerf.data.images import composite
+from ppo_nerf.engine import distributed
 from ppo_nerf.engine import state as train_state
 from ppo_nerf.engine.optim import budget_progress, lr_scale, make_optimizer, set_lr
 from ppo_nerf.engine.pixels import PixelSampler
 from ppo_nerf.engine.preflight import check_output_folder, checkpoint_bytes
-from ppo_nerf.engine.run_log import RunLog
-from ppo_nerf.engine.signals import StopRequests
+from ppo_nerf.engine.run_log import NullLog, RunLog
+from ppo_nerf.engine.signals import NAMES, StopRequests
 from ppo_nerf.engine.validation import Validator
 from ppo_nerf.errors import TrainingError
 from ppo_nerf.eval.metrics import psnr_from_mse
@@ -39,7 +43,7 @@ from ppo_nerf.eval.scene_info import scene_info, write_scene_info
 from ppo_nerf.fields.ngp import max_resolution_from_scene
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
-from ppo_nerf.pipeline import build_model, model_state, resolve_device, restore_model, save_config
+from ppo_nerf.pipeline import build_model, model_state, restore_model, save_config
 
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}
 """How `ppo-nerf train` exits after a signal (128 + the signal's number, as shells report it)."""
@@ -55,11 +59,17 @@ def set_scene_resolution(cfg: RunConfig, data: SceneDataset) -> None:
 def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
           on_step: Optional[Callable[[int, Model], None]] = None, resume: bool = False) -> dict:
     """Train a model as `cfg` says and save it in `run_dir` (with ``resume``, continue the run there
-    from its last good checkpoint). Returns a summary dict; ``summary["stopped_by"]`` says why it ended."""
-    run_dir = Path(run_dir)
-    device = resolve_device(cfg.device)
+    from its last good checkpoint). Returns a summary dict; ``summary["stopped_by"]`` says why it ended.
+    Under torchrun, every rank calls this; only rank 0 prints and writes."""
+    with distributed.session(cfg.device) as (world, device):
+        return _train(cfg, Path(run_dir), world, device, quiet or not world.is_main, on_step, resume)
+
+
+def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torch.device, quiet: bool,
+           on_step: Optional[Callable[[int, Model], None]], resume: bool) -> dict:
     torch.manual_seed(cfg.seed)
     tc = cfg.train
+    main = world.is_main
     say = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
 
     # ---- setup: data, model, optimiser, checks, logs
@@ -75,16 +85,22 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
         model.load_state_dict(restore_model(cfg, ckpt, path).state_dict())
         progress = train_state.restore(ckpt["train_state"], optimizer, model)
         say(f"resuming {run_dir} from {path.name} (step {progress.step}, {progress.elapsed:.0f} s trained)")
-    check_output_folder(run_dir, checkpoint_bytes(model, optimizer), tc.keep_checkpoints + 1)
+    # Each rank its own rays from here on (rank 0 goes on with the run's own generator).
+    distributed.seed_rank(world, cfg.seed, progress.step)
+    step_fn = distributed.wrap(model, optimizer, device) if world.distributed else None
+    if main:
+        check_output_folder(run_dir, checkpoint_bytes(model, optimizer), tc.keep_checkpoints + 1)
     cfg.sessions = tuple(cfg.sessions) + ({"started_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                                            "from_step": progress.step, "max_steps": tc.max_steps,
-                                           "max_time": tc.max_time, "resumed": resume},)
-    save_config(run_dir, cfg)
-    write_scene_info(run_dir, train_data)
+                                           "max_time": tc.max_time, "resumed": resume,
+                                           "world_size": world.world_size},)
+    if main:
+        save_config(run_dir, cfg)
+        write_scene_info(run_dir, train_data)
     pixels = PixelSampler(train_data, device)
     eval_bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
-    validator = Validator(val_data, device, eval_bg.cpu(), chunk=tc.render_chunk)
-    log = RunLog(run_dir)
+    validator = Validator(val_data, device, eval_bg.cpu(), chunk=tc.render_chunk) if main else None
+    log = RunLog(run_dir) if main else NullLog()
 
     def checkpoint() -> Path:
         state = {**model_state(model, train_data.aabb), "train_state": train_state.capture(progress, optimizer, model)}
@@ -106,12 +122,13 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
     with stop:
         try:
             while p.step < tc.max_steps:
-                p.elapsed = time.perf_counter() - t0
+                # Rank 0's clock and any rank's signal: every rank decides alike, at the same step.
+                p.elapsed, signum = distributed.rank0_clock(time.perf_counter() - t0, stop.signum)
                 if tc.max_time is not None and p.elapsed >= tc.max_time:
                     stopped_by = "max_time"
                     break
-                if stop.requested:
-                    stopped_by = stop.name
+                if signum:
+                    stopped_by = NAMES.get(signum, "SIGTERM")
                     break
                 p.step += 1
                 step = p.step
@@ -122,11 +139,16 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
                 rays, rgba = pixels(p.n_rays, aabb)
                 bg = torch.rand(p.n_rays, 3, device=device) if tc.random_background else eval_bg.expand(p.n_rays, 3)
                 target = composite(rgba, bg)
-                out = model.render_rays(rays, bg)
-                loss = model.training_loss(out, target)
+                if step_fn is not None:
+                    loss, out = step_fn(rays, bg, target)  # DDP: the backward all-reduces the gradients
+                else:
+                    out = model.render_rays(rays, bg)
+                    loss = model.training_loss(out, target)
                 optimizer.zero_grad(set_to_none=True)
                 finite = bool(torch.isfinite(loss))
-                if finite:
+                if finite or step_fn is not None:
+                    # Under DDP every rank joins the all-reduce, a non-finite loss too: the mean gradient
+                    # is then non-finite on every rank, and every rank skips the step alike.
                     loss.backward()
                     finite = _gradients_finite(optimizer)
                 if finite:
@@ -145,12 +167,14 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
                         stopped_by = "nonfinite"
                         break
 
-                n_samples = int(out["samples_per_ray"].sum())
-                p.rays_seen += p.n_rays
-                if finite:
-                    window.add(float(loss.detach()), n_samples, p.n_rays)
-                # Keep the samples per step near the target: this is what bounds time and memory per step.
-                ratio = tc.target_samples_per_step / max(n_samples, 1)
+                # Over every rank: the mean loss, the samples and rays of the whole (global) batch.
+                loss_value, loss_finite, n_samples, step_rays = distributed.global_step_stats(
+                    float(loss.detach()), bool(torch.isfinite(loss)), int(out["samples_per_ray"].sum()), p.n_rays)
+                p.rays_seen += step_rays
+                if finite and loss_finite:
+                    window.add(loss_value, n_samples, step_rays)
+                # Keep the samples per step (per rank) near the target: this bounds time and memory per step.
+                ratio = tc.target_samples_per_step * world.world_size / max(n_samples, 1)
                 p.n_rays = int(min(max(p.n_rays * min(max(ratio, 0.5), 2.0), tc.min_rays), tc.max_rays))
 
                 # ---- logging, validation, checkpoints
@@ -163,16 +187,16 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
                     bar.set_postfix(step=step, psnr=f"{rec['psnr']:.2f}", spr=f"{rec['samples_per_ray']:.1f}",
                                     rays_s=f"{rec['rays_per_s']:.0f}", val=f"{val.get('psnr', float('nan')):.2f}")
                     window = _Window()
-                if time.perf_counter() - last_val >= tc.val_every_seconds:
+                if main and time.perf_counter() - last_val >= tc.val_every_seconds:
                     val = validator(model)
                     last_val = time.perf_counter()
                     log.scalars(val, step, prefix="val")
                     log.line({"step": step, "time": last_val - t0, "val_psnr": val["psnr"],
                               "val_samples_per_ray": val["samples_per_ray"]})
-                if step % tc.checkpoint_every == 0:
+                if main and step % tc.checkpoint_every == 0:
                     p.elapsed = time.perf_counter() - t0
                     last_saved = _save_or_warn(checkpoint, last_saved, say) or last_saved
-                if on_step is not None:
+                if main and on_step is not None:
                     on_step(step, model)
                 bar.update(min(round(time.perf_counter() - t0), bar.total) - bar.n if by_time else 1)
         except KeyboardInterrupt:  # SIGINT before the handlers were in place, or in a library caller's thread
@@ -182,22 +206,23 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
             p.elapsed = time.perf_counter() - t0
             interrupted = stopped_by in EXIT_CODES
             save_error: Optional[TrainingError] = None
-            if p.step > 0 and stopped_by != "nonfinite" and (last_saved is None or not last_saved.name.endswith(
+            if main and p.step > 0 and stopped_by != "nonfinite" and (last_saved is None or not last_saved.name.endswith(
                     f"{p.step:09d}.ckpt")):
                 try:
                     last_saved = _save_or_warn(checkpoint, last_saved, say, final=True)
                 except TrainingError as e:
                     save_error, stopped_by = e, "save_failed"
             # A signal asks for a quick exit: the last validation is skipped (it can take seconds).
-            if p.step > 0 and not interrupted and stopped_by in ("max_steps", "max_time"):
+            if main and p.step > 0 and not interrupted and stopped_by in ("max_steps", "max_time"):
                 val = validator(model)
             summary = {"steps": p.step, "train_seconds": p.elapsed,
                        "rays_per_second": p.rays_seen / max(p.elapsed, 1e-9),
                        "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
                        "device": str(device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
-                       "checkpoint": str(last_saved) if last_saved else None}
+                       "checkpoint": str(last_saved) if last_saved else None, "world_size": world.world_size}
             log.line({"summary": summary})
-            write_json(run_dir / "train_summary.json", summary)
+            if main:
+                write_json(run_dir / "train_summary.json", summary)
             log.close()
     if save_error is not None:
         raise save_error

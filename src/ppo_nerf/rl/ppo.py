@@ -14,7 +14,7 @@ under a namespaced name. Adapted to this problem:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Optional
 
 import torch
 from torch import nn
@@ -66,9 +66,12 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[torch.Tensor], torch.Tensor],
-               params: list[nn.Parameter], optimizer: torch.optim.Optimizer, batch: Rollout, cfg: PPOConfig
-               ) -> dict[str, float]:
-    """Several epochs of clipped-surrogate updates over minibatches of rays. Returns diagnostics."""
+               params: list[nn.Parameter], optimizer: torch.optim.Optimizer, batch: Rollout, cfg: PPOConfig,
+               generator: Optional[torch.Generator] = None) -> dict[str, float]:
+    """Several epochs of clipped-surrogate updates over minibatches of rays. Returns diagnostics.
+
+    ``generator`` draws the minibatches (default: torch's global generator); ranks that run the same
+    update on the same gathered batch pass generators seeded alike, so they take the same steps."""
     n = batch.states.shape[0]
     mb = max(1, n // cfg.minibatches)
     stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
@@ -76,7 +79,7 @@ def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[
     nonfinite = 0
     stop = False
     for _ in range(cfg.epochs):
-        perm = torch.randperm(n, device=batch.states.device)
+        perm = torch.randperm(n, device=batch.states.device, generator=generator)
         for start in range(0, n, mb):
             idx = perm[start:start + mb]
             valid = batch.valid[idx]

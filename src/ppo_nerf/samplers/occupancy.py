@@ -12,6 +12,7 @@ from typing import Optional
 
 import torch
 
+from ppo_nerf import collectives
 from ppo_nerf.rays import RayBundle, RaySamples
 from ppo_nerf.samplers.base import DensityFn, Sampler, terminate_early
 from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
@@ -88,16 +89,22 @@ class OccupancyGridSampler(Sampler):
 
     @torch.no_grad()
     def refresh(self, density_fn: DensityFn, all_cells: bool) -> None:
-        """One EMA update of the grid from fresh density samples."""
+        """One EMA update of the grid from fresh density samples.
+
+        Under data-parallel training each rank evaluates its share of the cells and a max over the
+        ranks merges them: a cell's EMA is max(decay * old, new) wherever it was evaluated and
+        decay * old elsewhere, so the merged grid is the single-process update of all the cells,
+        identical on every rank, at 1/N of the density evaluations each."""
         n = self.cfg.resolution ** 3
         dev = self.occs.device
         if all_cells:
-            idx = torch.arange(n, device=dev)
+            idx = collectives.my_share(torch.arange(n, device=dev))
         else:
-            uniform = torch.randint(0, n, (n // 4,), device=dev)
+            draw = n // 4 // collectives.world_size()
+            uniform = torch.randint(0, n, (draw,), device=dev)
             occupied = self.binary.nonzero(as_tuple=True)[0]
             if len(occupied) > 0:
-                occupied = occupied[torch.randint(0, len(occupied), (n // 4,), device=dev)]
+                occupied = occupied[torch.randint(0, len(occupied), (draw,), device=dev)]
             idx = torch.cat([uniform, occupied])
         new = torch.empty(len(idx), device=dev)
         for i in range(0, len(idx), self.cfg.chunk):
@@ -105,6 +112,7 @@ class OccupancyGridSampler(Sampler):
             new[i:i + self.cfg.chunk] = 1.0 - torch.exp(-density_fn(x) * self.step_size)
         self.occs.mul_(self.cfg.ema_decay)
         self.occs.scatter_reduce_(0, idx, new, reduce="amax")
+        collectives.all_reduce_(self.occs, "max")
         thre = min(self.cfg.threshold, float(self.occs.mean()))
         self.binary.copy_(self.occs > thre)
 

@@ -28,6 +28,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch import nn
 
+from ppo_nerf import collectives
 from ppo_nerf.encodings.frequency import frequency_encode
 from ppo_nerf.mlp import mlp
 from ppo_nerf.rays import RayBundle, RaySamples, points_along
@@ -294,10 +295,22 @@ class PPOSampler(Sampler):
             adv = (reward - values)[:, None].expand_as(alphas).contiguous()
         batch = Rollout(states=ro.states, bits=ro.bits, old_log_prob=ro.log_prob, valid=ro.allowed,
                         adv=adv, returns=reward, old_values=values)
+        generator = None
+        if collectives.active():
+            # One policy over every rank: each rank scored its own rollout rays with its own field
+            # evaluations; the rays are gathered and every rank takes the same update on the global
+            # batch (advantages normalised over it), its minibatches drawn alike.
+            batch = Rollout(*collectives.gather_rows_many([batch.states, batch.bits, batch.old_log_prob,
+                                                            batch.valid, batch.adv, batch.returns,
+                                                            batch.old_values]))
+            generator = torch.Generator(device=batch.states.device).manual_seed(step)
         params = list(self.actor.parameters()) + list(self.critic.parameters())
         with torch.enable_grad():
-            stats.update(ppo_update(self.logits, self.value, params, self.optimizer, batch, c.ppo))
-        stats["ppo/mean_reward"] = float(reward.mean())
+            stats.update(ppo_update(self.logits, self.value, params, self.optimizer, batch, c.ppo, generator))
+        # The same update on the same data gives the same weights; the broadcast keeps it so even where
+        # a reduction's order differs between ranks.
+        collectives.broadcast_(params)
+        stats["ppo/mean_reward"] = float(batch.returns.mean())
         stats["ppo/samples_per_ray"] = ro.policy_spr
         stats["ppo/greedy_samples_per_ray"] = ro.greedy_spr
         stats["ppo/decidable_per_ray"] = float(ro.allowed.float().sum(1).mean())
