@@ -250,3 +250,15 @@ def test_without_matplotlib_figures_are_skipped_with_one_line(scene, tmp_path, m
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk["figures"] == [] and "matplotlib" in on_disk["figures_skipped"]
     assert "## Table 3" in (tmp_path / "results.md").read_text()
+
+
+def test_nproc_trains_each_preset_on_that_many_ranks(scene, tmp_path):
+    out = tmp_path / "out"
+    results = bench(scene, "ngp-occ", out, max_steps=4, eval_views=1, device="cpu", poll_seconds=0.5,
+                    figures=False, nproc=2, print_fn=lambda line: None)
+    rec = results["presets"][0]
+    assert rec["status"] == "ok", rec["error"]
+    assert results["nproc"] == 2 and rec["world_size"] == 2 and rec["steps"] == 4
+    assert rec["train_peak_memory_mb"] > 0
+    assert "in 2 data-parallel processes" in (out / "results.md").read_text()
+    assert check_results(json.loads((out / "results.json").read_text())) == []

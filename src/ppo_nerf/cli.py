@@ -164,7 +164,7 @@ def cmd_bench(args) -> int:
     results = bench(args.data, args.presets, args.output, downscale=args.downscale, max_time=args.max_time,
                     max_steps=args.max_steps, eval_views=args.eval_views, device=args.device, seed=args.seed,
                     command=["ppo-nerf"] + list(sys.argv[1:] if args.argv is None else args.argv),
-                    figures=not args.no_figures)
+                    figures=not args.no_figures, nproc=args.nproc)
     failed = [r["preset"] for r in results["presets"] if r.get("error")]
     if failed:
         print(f"ppo-nerf bench: {len(failed)} of {len(results['presets'])} presets failed: {', '.join(failed)} "
@@ -320,6 +320,8 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", default="auto", help=device_help)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-figures", action="store_true", help="write results.json and results.md only")
+    s.add_argument("--nproc", type=_positive_int, default=1,
+                   help="train each preset data-parallel in N processes (torchrun on this machine; default 1)")
     s.add_argument("--output", required=True, help="folder for results.json, results.md, figures/ and runs/")
     s.set_defaults(func=cmd_bench)
 

@@ -17,12 +17,15 @@ from ppo_nerf.bench.records import read_jsonl
 from ppo_nerf.eval.memory import rss_to_mb
 
 # The training child: `ppo_nerf.cli.main(argv)` in a process of its own, then its own peaks to a JSON
-# file. CUDA max allocated can only be read inside the process that allocated.
+# file. CUDA max allocated can only be read inside the process that allocated. Under torchrun
+# (bench --nproc N) every rank runs it and rank 0 reports.
 TRAIN_WRAPPER = r"""
-import json, resource, sys
+import json, os, resource, sys
 from ppo_nerf.cli import main
 report, argv = sys.argv[1], sys.argv[2:]
 code = main(argv)
+if os.environ.get("RANK", "0") != "0":
+    raise SystemExit(code)
 peak = {"ru_maxrss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "cuda_max_allocated_mb": None}
 torch = sys.modules.get("torch")
 if torch is not None and torch.cuda.is_available() and torch.cuda.is_initialized():

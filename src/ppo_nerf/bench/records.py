@@ -54,6 +54,7 @@ def fill_train(rec: dict, run_dir: Path, summary: dict, wall: float, peak: dict)
     curve = val_curve(log, summary)
     rec.update(steps=summary.get("steps"), train_seconds=summary.get("train_seconds"), train_wall_seconds=wall,
                rays_per_second=summary.get("rays_per_second"), final_val_psnr=summary.get("final_val_psnr"),
+               world_size=summary.get("world_size", 1),
                val_curve=curve, time_to_psnr=time_to_psnr(curve))
     rec.update(peak)
 

@@ -36,6 +36,8 @@ def results_markdown(results: dict) -> str:
     m, d, b = results["machine"], results["device"], results["budget"]
     budget = (f"{b['max_time']:g} s of training" if b.get("max_time") is not None else
               f"{b['max_steps']} steps" if b.get("max_steps") is not None else "each preset's default steps")
+    if (results.get("nproc") or 1) > 1:
+        budget += f" in {results['nproc']} data-parallel processes (torchrun)"
     git = results.get("git_commit") or {}
     dev_text = d.get("cuda_device") or m.get("cpu_model") or m.get("processor")
     views = sorted({r["eval_views"] for r in recs if r.get("eval_views") is not None})

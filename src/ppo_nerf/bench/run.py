@@ -95,11 +95,19 @@ class _PresetRunner:
     """Trains and evaluates one preset after another in child processes, filling their records."""
 
     def __init__(self, out: Path, data: Path, downscale: int, dev, seed: int, budget: dict,
-                 eval_views: Optional[int], poll_seconds: float, print_fn: PrintFn):
+                 eval_views: Optional[int], poll_seconds: float, print_fn: PrintFn, nproc: int = 1):
         self.out, self.data, self.downscale, self.dev, self.seed = out, data, downscale, dev, seed
         self.budget, self.eval_views, self.poll_seconds, self.print_fn = budget, eval_views, poll_seconds, print_fn
         self.exe = [sys.executable]
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        if nproc > 1:
+            # torchrun starts a script file, not a -c string: the wrapper is written beside the results.
+            script = out / "train_child.py"
+            atomic_write_text(script, TRAIN_WRAPPER)
+            self.train_exe = self.exe + ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={nproc}",
+                                         str(script)]
+        else:
+            self.train_exe = self.exe + ["-c", TRAIN_WRAPPER]
 
     def train(self, tag: str, name: str, rec: dict, run_dir: Path) -> bool:
         if run_dir.exists():
@@ -107,7 +115,7 @@ class _PresetRunner:
         rec.update(run_dir=str(run_dir), train_log=str(run_dir / "train.log"), status="training")
         peak_file = run_dir / "train_peak.json"
         max_time, max_steps = self.budget["max_time"], self.budget["max_steps"]
-        cmd = self.exe + ["-c", TRAIN_WRAPPER, str(peak_file), "train", "--data", str(self.data), "--preset", name,
+        cmd = self.train_exe + [str(peak_file), "train", "--data", str(self.data), "--preset", name,
                           "--downscale", str(self.downscale), "--device", str(self.dev), "--seed", str(self.seed),
                           "--output", str(run_dir), "--overwrite"]
         if max_time is not None:
@@ -156,9 +164,10 @@ class _PresetRunner:
 def bench(data: str | Path, presets: str | Sequence[str], output: str | Path, downscale: int = 1,
           max_time: Optional[float] = None, max_steps: Optional[int] = None, eval_views: Optional[int] = None,
           device: str = "auto", seed: int = 0, command: Optional[Sequence[str]] = None, figures: bool = True,
-          poll_seconds: float = 3.0, print_fn: PrintFn = print) -> dict:
+          poll_seconds: float = 3.0, print_fn: PrintFn = print, nproc: int = 1) -> dict:
     """Trains and evaluates ``presets`` one after another; writes OUT/results.json, results.md and
-    figures; returns the results dict (a preset that failed has ``error`` set)."""
+    figures; returns the results dict (a preset that failed has ``error`` set). ``nproc`` > 1 trains
+    each preset data-parallel in that many processes (torchrun, one machine)."""
     from ppo_nerf.pipeline import resolve_device
 
     names = parse_presets(presets)
@@ -172,14 +181,17 @@ def bench(data: str | Path, presets: str | Sequence[str], output: str | Path, do
 
     budget = _budget(max_time, max_steps)
     argv = list(command) if command is not None else list(sys.argv)
+    if nproc < 1:
+        raise PPONeRFError(f"--nproc {nproc}: expected a positive number of processes")
     results = new_results(names, data, downscale, budget, eval_views, dev, device, argv)
+    results["nproc"] = nproc
     write_json(out / "results.json", results)
-    runner = _PresetRunner(out, data, downscale, dev, seed, budget, eval_views, poll_seconds, print_fn)
+    runner = _PresetRunner(out, data, downscale, dev, seed, budget, eval_views, poll_seconds, print_fn, nproc)
     t_start = time.perf_counter()
     budget_text = (f"{max_time:g} s" if max_time is not None else f"{max_steps} steps" if max_steps is not None
                    else "the preset's default steps")
     print_fn(f"ppo-nerf bench: {len(names)} preset{'s' if len(names) != 1 else ''} on {data} (downscale {downscale}), "
-             f"{budget_text} each, device {dev} -> {out}")
+             f"{budget_text} each, device {dev}{f', {nproc} processes each' if nproc > 1 else ''} -> {out}")
     try:
         for i, (name, rec) in enumerate(zip(names, results["presets"]), 1):
             tag = f"[{i}/{len(names)}] {name}"
