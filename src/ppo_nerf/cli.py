@@ -150,6 +150,18 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_samplers(args) -> int:
+    from ppo_nerf.eval.fronts import compare_samplers
+
+    if not (Path(args.run) / "config.json").is_file():
+        raise PPONeRFError(f"{args.run}: not a run folder (no config.json)")
+    compare_samplers(Path(args.run), Path(args.output), data=args.data, split=args.split, max_views=args.max_views,
+                     device=args.device, command=" ".join(["ppo-nerf"] + list(sys.argv[1:] if args.argv is None
+                                                                             else args.argv)))
+    print(f"wrote {Path(args.output) / 'samplers.json'} and {Path(args.output) / 'pareto.png'}")
+    return 0
+
+
 def cmd_render(args) -> int:
     from ppo_nerf.eval.render import render
 
@@ -276,6 +288,16 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", default="auto", help=device_help)
     s.add_argument("--output", required=True, help="metrics JSON to write")
     s.set_defaults(func=cmd_eval)
+
+    s = sub.add_parser("samplers", help="one trained field rendered with every sampler: samplers.json and Pareto "
+                       "fronts (PSNR against samples per ray)")
+    s.add_argument("--run", required=True, help="a hash-grid run folder (ngp-occ, ppo-nerf, ...)")
+    s.add_argument("--data", default=None, help="dataset folder (default: the one trained on)")
+    s.add_argument("--split", default="test")
+    s.add_argument("--max-views", type=_positive_int, default=None, help="render only the first K views")
+    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--output", required=True, help="folder for samplers.json and pareto.png")
+    s.set_defaults(func=cmd_samplers)
 
     s = sub.add_parser("render", help="render an orbit video or one image")
     s.add_argument("--run", required=True, help="run folder")

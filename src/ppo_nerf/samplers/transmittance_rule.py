@@ -1,0 +1,49 @@
+"""A closed-form rule on the PPO agent's own input: the occupancy grid's opacities along the ray.
+
+Keep interval i where the grid's opacity there exceeds ``tau`` and the transmittance of the kept
+intervals in front of it, T_i = prod_{kept j < i} (1 - alpha_j), still exceeds ``epsilon``. It asks
+what a learned policy adds beyond a rule that reads the same state: the same-field comparison
+(`ppo-nerf samplers`) puts both on one plot.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+from ppo_nerf.rays import RayBundle, RaySamples
+from ppo_nerf.samplers.base import DensityFn, Sampler, terminate_early
+from ppo_nerf.samplers.occupancy import OccupancyGridSampler
+from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+
+
+def rule_mask(alpha: torch.Tensor, occupied: torch.Tensor, tau: float, epsilon: float) -> torch.Tensor:
+    """(R, K) bool: occupied intervals with opacity above ``tau`` whose kept-intervals transmittance in
+    front of them is above ``epsilon`` (``alpha`` (R, K) in [0, 1])."""
+    dense = occupied & (alpha > tau)
+    a = torch.where(dense, alpha, torch.zeros_like(alpha)).clamp(0.0, 1.0)
+    trans = torch.cumprod(1.0 - a, dim=1)
+    trans = torch.cat([torch.ones_like(trans[:, :1]), trans[:, :-1]], dim=1)  # exclusive: in front of i
+    return dense & (trans > epsilon)
+
+
+class TransmittanceRuleSampler(Sampler):
+    """The rule over a trained run's grid (shared, not copied): 192 uniform intervals, the grid's EMA
+    opacity at each midpoint, ``rule_mask``, then optional early termination on the field's density."""
+
+    def __init__(self, grid: OccupancyGridSampler, tau: float, epsilon: float, n_bins: int = 192,
+                 early_termination: float = 0.0):
+        super().__init__()
+        self.grid, self.tau, self.epsilon = grid, tau, epsilon
+        self.n_bins, self.early_termination = n_bins, early_termination
+
+    @torch.no_grad()
+    def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
+        starts, ends = uniform_bins(rays, self.n_bins, jitter=False)
+        valid = ends > starts
+        cells = self.grid.cell_index(rays.midpoints(starts, ends).reshape(-1, 3))
+        occupied = self.grid.binary[cells].view_as(starts) & valid
+        alpha = torch.where(valid, self.grid.occs[cells].view_as(starts), torch.zeros_like(starts))
+        keep = rule_mask(alpha, occupied, self.tau, self.epsilon)
+        return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.early_termination)
