@@ -140,8 +140,12 @@ def touched_rows(args) -> dict:
     for name, (model, c) in models.items():
         model.train()
         pixels = PixelSampler(data, torch.device("cpu"))
+        # As many rays as the batch-size controller would draw for this field: the preset's samples per step.
+        with torch.no_grad():
+            probe, _ = pixels(4096, data.aabb)
+            spr = max(float(model.render_rays(probe, torch.ones(4096, 3))["samples_per_ray"].float().mean()), 1.0)
+        n_rays = int(min(max(c.train.target_samples_per_step / spr, c.train.min_rays), c.train.max_rays))
         torch.manual_seed(1)
-        n_rays = c.train.target_samples_per_step // 8
         rays, rgba = pixels(n_rays, data.aabb)
         bg = torch.rand(n_rays, 3)
         out_ = model.render_rays(rays, bg)
