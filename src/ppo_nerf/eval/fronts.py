@@ -49,9 +49,9 @@ class SweepConfig:
 
     early_terminations: tuple = (0.0, 1e-4, 1e-3, 1e-2, 3e-2)
     """Transmittance thresholds of the grid's early termination (0: none)."""
-    rule_taus: tuple = (0.005, 0.02, 0.1)
+    rule_taus: tuple = (0.005, 0.05, 0.3)
     """Grid opacities above which the rule keeps an interval."""
-    rule_epsilons: tuple = (1e-3, 1e-2, 1e-1)
+    rule_epsilons: tuple = (1e-8, 1e-6, 1e-4, 1e-2)
     """Transmittances of the kept intervals below which the rule stops."""
     policy_thresholds: tuple = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
     """Probabilities above which the policy samples an interval."""
