@@ -19,6 +19,19 @@ Output (``DIR``):
 
 Cameras: radius 4 on the upper hemisphere (elevation 10 to 75 degrees, uniform azimuth,
 drawn with ``numpy.random.default_rng(seed)``), looking at the origin, +z up.
+
+``make_environment_scene`` (``make-scene --environment``) puts the same object inside a textured
+room (:mod:`ppo_nerf.data.environment`): every pixel opaque, the stand-in for a real capture, seen
+by a phone-like 60-degree camera from a spiral path around the object (radius 4, elevation 10 to
+75 degrees, ``round(sqrt(N / 4))`` turns, the start drawn from the seed). It is
+written in the instant-ngp format, since only that format's loader grows the scene box
+(``aabb_scale`` 4: [-6, 6]^3, which holds the room; Blender's box is fixed at [-1.5, 1.5]^3 and
+would leave the walls outside it):
+- ``transforms.json``: ``fl_x fl_y cx cy w h``, ``aabb_scale`` 4, ``depth_scale`` and frames with
+  ``file_path`` (``images/r_0.png``), ``depth_file_path`` (``depth/r_0.png``) and the ground-truth
+  ``transform_matrix`` (every 8th frame is the test split, as the format's loader reads it);
+- ``images/r_{i}.png``: 8-bit RGB, nothing else in that folder (``process-data --images DIR/images``);
+- ``depth/r_{i}.png``: 16-bit depth as above, the room included (no 0 anywhere).
 """
 
 from __future__ import annotations
@@ -31,9 +44,11 @@ import numpy as np
 import torch
 
 from ppo_nerf.data.cameras import focal_from_fov, look_at
+from ppo_nerf.data.environment import ROOM_AABB_SCALE, room_hit
 from ppo_nerf.data.images import downscale_area, write_png
 
 CAMERA_ANGLE_X = 0.6911112070083618  # same field of view as NeRF-synthetic
+ENVIRONMENT_FOV_X = math.pi / 3  # 60 degrees, near a phone's main camera; SfM is better conditioned than at 40
 CAMERA_RADIUS = 4.0
 DEPTH_SCALE = 5000.0
 SUPERSAMPLE = 2
@@ -154,12 +169,17 @@ def _albedo(p, obj):
     return out
 
 
-def _shade(o, d):
-    """RGBA (R, 4) straight alpha and depth (R,) (inf: miss) of rays with unit directions."""
+def _shade(o, d, environment: bool = False):
+    """RGBA (R, 4) straight alpha and depth (R,) (inf: miss) of rays with unit directions;
+    ``environment``: rays that miss the object hit the room (opaque, finite depth)."""
     t, n, obj = _intersect(o, d)
     hit = obj >= 0
     rgba = np.zeros((len(o), 4))
     depth = np.where(hit, t, np.inf)
+    if environment and not hit.all():
+        t_room, rgb_room = room_hit(o[~hit], d[~hit])
+        rgba[~hit, :3], rgba[~hit, 3] = rgb_room, 1.0
+        depth[~hit] = t_room
     if not hit.any():
         return rgba, depth
     oh, dh, nh, objh = o[hit], d[hit], n[hit], obj[hit]
@@ -180,8 +200,11 @@ def _shade(o, d):
     return rgba, depth
 
 
-def ray_trace_view(c2w: torch.Tensor, resolution: int, fov_x: float = CAMERA_ANGLE_X) -> tuple[np.ndarray, np.ndarray]:
-    """Ray-traces one view of the procedural scene (the ground truth, not a NeRF render): RGBA float32 (H, W, 4) straight alpha and depth float32 (H, W), 0 = miss."""
+def ray_trace_view(c2w: torch.Tensor, resolution: int, fov_x: float = CAMERA_ANGLE_X,
+                   environment: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Ray-traces one view of the procedural scene (the ground truth, not a NeRF render): RGBA float32 (H, W, 4) straight alpha and depth float32 (H, W), 0 = miss.
+
+    ``environment``: inside the textured room (alpha 1 everywhere)."""
     s = SUPERSAMPLE
     res = resolution * s
     f = focal_from_fov(res, fov_x)
@@ -192,7 +215,7 @@ def ray_trace_view(c2w: torch.Tensor, resolution: int, fov_x: float = CAMERA_ANG
     d = dirs_cam @ m[:3, :3].T
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     o = np.broadcast_to(m[:3, 3], d.shape)
-    rgba, depth = _shade(o, d)
+    rgba, depth = _shade(o, d, environment)
     rgba = downscale_area(rgba.reshape(res, res, 4).astype(np.float32), s)
     covered = np.isfinite(depth).reshape(resolution, s, resolution, s)
     dsum = np.where(np.isfinite(depth), depth, 0.0).reshape(resolution, s, resolution, s).sum(axis=(1, 3))
@@ -206,6 +229,22 @@ def _camera_poses(n: int, rng: np.random.Generator) -> list[torch.Tensor]:
     for _ in range(n):
         az = rng.uniform(0.0, 2 * math.pi)
         el = math.radians(rng.uniform(10.0, 75.0))
+        eye = CAMERA_RADIUS * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        poses.append(look_at(eye.tolist(), (0.0, 0.0, 0.0)))
+    return poses
+
+
+def _spiral_poses(n: int, rng: np.random.Generator) -> list[torch.Tensor]:
+    """``n`` cameras on a spiral over the same band as :func:`_camera_poses` (radius 4, elevation 10 to
+    75 degrees, looking at the origin), the path a person walks around an object while filming it:
+    ``round(sqrt(n / 4))`` turns (at least one) rising evenly, from a seeded azimuth."""
+    turns = max(1, round(math.sqrt(n / 4)))
+    az0 = rng.uniform(0.0, 2 * math.pi)
+    poses = []
+    for i in range(n):
+        frac = (i + 0.5) / n
+        az = az0 + 2 * math.pi * turns * frac
+        el = math.radians(10.0 + 65.0 * frac)
         eye = CAMERA_RADIUS * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         poses.append(look_at(eye.tolist(), (0.0, 0.0, 0.0)))
     return poses
@@ -252,4 +291,36 @@ def make_scene(
             "frames": frames,
         }
         (out / f"transforms_{split}.json").write_text(json.dumps(meta, indent=2))
+    return out
+
+
+def make_environment_scene(output: str | Path, n_views: int = 40, resolution: int = 192, seed: int = 0,
+                           fov_x: float = ENVIRONMENT_FOV_X) -> Path:
+    """Renders the object inside the textured room into ``output`` in the instant-ngp format; returns
+    the folder. ``n_views`` frames in one ``transforms.json`` (every 8th is a test view), each
+    ``resolution`` pixels square with a horizontal field of view ``fov_x`` (radians), on a spiral
+    around the object (:func:`_spiral_poses`, its start drawn from ``seed``). See the module
+    docstring for the files. The CLI's ``make-scene --environment --views N`` maps to ``n_views=N``.
+    """
+    out = Path(output)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "depth").mkdir(exist_ok=True)
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i, c2w in enumerate(_spiral_poses(n_views, rng)):
+        rgba, depth = ray_trace_view(c2w, resolution, fov_x, environment=True)
+        write_png(out / "images" / f"r_{i}.png", np.round(rgba[..., :3] * 255).astype(np.uint8))
+        write_png(out / "depth" / f"r_{i}.png", np.clip(np.round(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16))
+        frames.append({"file_path": f"images/r_{i}.png", "depth_file_path": f"depth/r_{i}.png",
+                       "transform_matrix": c2w.tolist()})
+    f = focal_from_fov(resolution, fov_x)
+    meta = {
+        "fl_x": f, "fl_y": f, "cx": resolution / 2, "cy": resolution / 2, "w": resolution, "h": resolution,
+        "aabb_scale": ROOM_AABB_SCALE,
+        "depth_scale": DEPTH_SCALE,
+        "depth_note": "depth_file_path: 16-bit PNG, distance along the unit ray = value / depth_scale",
+        "generator": f"ppo_nerf.data.scene_generator environment seed={seed} resolution={resolution}",
+        "frames": frames,
+    }
+    (out / "transforms.json").write_text(json.dumps(meta, indent=2))
     return out
