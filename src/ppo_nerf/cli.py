@@ -37,28 +37,22 @@ def _positive_float(text: str) -> float:
 def cmd_make_scene(args) -> int:
     from ppo_nerf.data.scene_generator import make_environment_scene, make_scene
 
-    n = args.views
-    t = time.perf_counter()
-    if args.environment:
-        res = args.resolution or 192
-        out = make_environment_scene(args.output, n_views=n, resolution=res, seed=args.seed)
-        print(f"wrote a procedural scene in a room ({n} views, {res}x{res}, instant-ngp transforms.json) to {out} "
-              f"in {time.perf_counter() - t:.1f} s")
-        return 0
-    res = args.resolution or 64
-    out = make_scene(args.output, n_train=n, n_val=max(2, n // 12), n_test=max(4, n // 8), resolution=res,
-                     seed=args.seed)
-    print(f"wrote a procedural scene ({n} train views, {res}x{res}) to {out} in {time.perf_counter() - t:.1f} s")
+    n, res, t = args.views, args.resolution or (192 if args.environment else 64), time.perf_counter()
+    if args.environment:  # one transforms.json (instant-ngp), every 8th view a test view
+        out, what = make_environment_scene(args.output, n_views=n, resolution=res, seed=args.seed), "views in a room"
+    else:
+        out, what = make_scene(args.output, n_train=n, n_val=max(2, n // 12), n_test=max(4, n // 8), resolution=res,
+                               seed=args.seed), "train views"
+    print(f"wrote a procedural scene ({n} {what}, {res}x{res}) to {out} in {time.perf_counter() - t:.1f} s")
     return 0
 
 
 def cmd_process_data(args) -> int:
     from ppo_nerf.capture.process import ProcessConfig, process_data
 
-    cfg = ProcessConfig(output=Path(args.output), images=args.images, video=args.video, frames=args.frames,
-                        max_size=args.max_size, matcher=args.matcher, min_registered=args.min_registered,
-                        overwrite=args.overwrite, seed=args.seed, verbose=args.verbose)
-    print(process_data(cfg, log=print).summary())
+    flags = ("output", "images", "video", "frames", "max_size", "matcher", "min_registered", "overwrite", "seed",
+             "verbose")
+    print(process_data(ProcessConfig(**{k: getattr(args, k) for k in flags}), log=print).summary())
     return 0
 
 
@@ -255,31 +249,26 @@ def make_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("make-scene", help="render the built-in procedural scene (Blender format)")
     s.add_argument("--output", required=True, help="folder to write")
-    s.add_argument("--resolution", type=_positive_int, default=None, help="image width = height in pixels "
-                   "(default 64; 192 with --environment)")
-    s.add_argument("--views", type=_positive_int, default=60, help="training views (val and test get fewer); "
-                   "with --environment, all views (every 8th is a test view)")
+    s.add_argument("--resolution", type=_positive_int, default=None, help="image width = height (64; 192 in a room)")
+    s.add_argument("--views", type=_positive_int, default=60, help="training views (val and test get fewer)")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--environment", action="store_true", help="the object inside a textured room, every pixel "
-                   "opaque (instant-ngp transforms.json, aabb_scale 4): a stand-in for a real capture")
+    s.add_argument("--environment", action="store_true", help="inside a textured room, every pixel opaque "
+                   "(instant-ngp format, aabb_scale 4, every 8th of --views a test view): a stand-in for a capture")
     s.set_defaults(func=cmd_make_scene)
 
-    s = sub.add_parser("process-data", help="photos or a video -> camera poses (COLMAP) -> a dataset folder")
+    s = sub.add_parser("process-data", help="photos or a video -> poses (COLMAP) -> a dataset (docs/captures.md)")
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", type=Path, help="folder of photos of one camera")
-    src.add_argument("--video", type=Path, help="video file; --frames of it are kept")
-    s.add_argument("--frames", type=_positive_int, default=None, help="with --video: keep the sharpest frame of "
-                   "each of N even windows (default 50)")
-    s.add_argument("--max-size", type=_positive_int, default=None, metavar="PX",
-                   help="resize so the long side is at most PX (photos of mixed sizes: to one size)")
+    src.add_argument("--video", type=Path, help="video file")
+    s.add_argument("--frames", type=_positive_int, help="--video: the sharpest frame of each of N windows (50)")
+    s.add_argument("--max-size", type=_positive_int, metavar="PX", help="long side at most PX (mixed sizes: to one)")
     s.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
                    help="match every pair (photos) or neighbours in name order (a video)")
-    s.add_argument("--min-registered", type=float, default=0.5, metavar="SHARE",
-                   help="fail unless this share of the images gets a pose (default 0.5)")
+    s.add_argument("--min-registered", type=float, default=0.5, metavar="SHARE", help="least share posed (0.5)")
     s.add_argument("--seed", type=int, default=0, help="COLMAP's random seed")
     s.add_argument("--overwrite", action="store_true", help="replace an --output folder that holds something")
     s.add_argument("--verbose", action="store_true", help="show COLMAP's log")
-    s.add_argument("--output", required=True, help="dataset folder to write (transforms.json, images/)")
+    s.add_argument("--output", type=Path, required=True, help="dataset folder to write (transforms.json, images/)")
     s.set_defaults(func=cmd_process_data)
 
     s = sub.add_parser("train", help="train a preset on a dataset, or continue a run (--resume)")
