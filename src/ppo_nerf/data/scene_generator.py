@@ -1,6 +1,7 @@
-"""A procedural test scene rendered by analytic ray casting into the Blender format.
+"""A procedural test scene rendered by analytic ray casting into the Blender format (inside a
+room: the instant-ngp format).
 
-Backs ``ppo-nerf make-scene --output DIR [--resolution R] [--views N] [--seed S]``.
+Backs ``ppo-nerf make-scene --output DIR [--resolution R] [--views N] [--seed S] [--environment]``.
 
 The object sits inside [-1.5, 1.5]^3 (Blender world, +z up): a checker-textured sphere, a
 stripe-textured box, a ring-striped cylinder with caps, all on a checkered base slab, so
