@@ -332,9 +332,28 @@ def test_unreadable_video(tmp_path):
     no_leftovers(tmp_path)
 
 
-def test_pycolmap_missing(env_scene, tmp_path, monkeypatch):
+def small_photos(folder: Path, n: int = 3) -> Path:
+    """``n`` small noise photos of one size: inputs that pass every check made before pycolmap runs."""
+    folder.mkdir()
+    rng = np.random.default_rng(7)
+    for i in range(n):
+        write_png(folder / f"p_{i}.png", rng.integers(0, 256, (24, 32, 3), dtype=np.uint8))
+    return folder
+
+
+def test_unreadable_photo(tmp_path):
+    photos = small_photos(tmp_path / "photos")
+    (photos / "p_1.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    code, _, err = run_cli("process-data", "--images", photos, "--output", tmp_path / "out")
+    line = one_line_error(err)
+    assert code == 2 and "p_1.png" in line and "not a readable image" in line and not (tmp_path / "out").exists()
+    no_leftovers(tmp_path)
+
+
+def test_pycolmap_missing(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pycolmap", None)  # `import pycolmap` raises ImportError
-    code, _, err = run_cli("process-data", "--images", env_scene / "images", "--output", tmp_path / "out")
+    photos = small_photos(tmp_path / "photos")
+    code, _, err = run_cli("process-data", "--images", photos, "--output", tmp_path / "out")
     line = one_line_error(err)
     assert code == 2 and "pycolmap" in line and "pip install -e '.[colmap]'" in line
     assert not (tmp_path / "out").exists()
@@ -359,17 +378,17 @@ def test_too_few_registered_lists_them_and_leaves_the_output_as_it_was(env_scene
     no_leftovers(tmp_path)
 
 
-def test_output_that_holds_something_needs_overwrite(env_scene, tmp_path):
+def test_output_that_holds_something_needs_overwrite_and_bad_flags(tmp_path):
+    photos = small_photos(tmp_path / "photos")
     out = tmp_path / "out"
     out.mkdir()
     (out / "keep.txt").write_text("x")
-    code, _, err = run_cli("process-data", "--images", env_scene / "images", "--output", out)
+    code, _, err = run_cli("process-data", "--images", photos, "--output", out)
     assert code == 2 and "--overwrite" in one_line_error(err) and [p.name for p in out.iterdir()] == ["keep.txt"]
-    code, _, err = run_cli("process-data", "--images", env_scene / "images", "--overwrite",
-                           "--output", env_scene / "images")
-    assert code == 2 and "input" in one_line_error(err)
-    code, _, err = run_cli("process-data", "--images", env_scene / "images", "--frames", 10, "--output", out)
+    code, _, err = run_cli("process-data", "--images", photos, "--overwrite", "--output", photos)
+    assert code == 2 and "input" in one_line_error(err) and len(list(photos.iterdir())) == 3
+    code, _, err = run_cli("process-data", "--images", photos, "--frames", 10, "--output", tmp_path / "new")
     assert code == 2 and "--frames" in one_line_error(err)
-    code, _, err = run_cli("process-data", "--images", env_scene / "images", "--min-registered", 1.5, "--output", out)
-    assert code == 2 and "--min-registered" in one_line_error(err)
+    code, _, err = run_cli("process-data", "--images", photos, "--min-registered", 1.5, "--output", tmp_path / "new")
+    assert code == 2 and "--min-registered" in one_line_error(err) and not (tmp_path / "new").exists()
     no_leftovers(tmp_path)
