@@ -90,7 +90,8 @@ def pose_errors(out: Path, truth: dict[str, np.ndarray]) -> tuple[np.ndarray, np
     want = np.stack([truth[n] for n in names])
     s, r, t = P.umeyama(got[:, :3, 3], want[:, :3, 3])
     pos = s * got[:, :3, 3] @ r.T + t
-    return P.rotation_error_deg(r @ got[:, :3, :3], want[:, :3, :3]), np.linalg.norm(pos - want[:, :3, 3], axis=1), len(names)
+    rot = P.rotation_error_deg(r @ got[:, :3, :3], want[:, :3, :3])
+    return rot, np.linalg.norm(pos - want[:, :3, 3], axis=1), len(names)
 
 
 # ----------------------------------------------------------------------------- poses.py (numpy only)
@@ -164,7 +165,7 @@ def test_opencv_to_opengl_flips_y_and_z():
 
 def test_normalize_poses_centres_orients_and_scales():
     """True OpenGL poses, moved into an arbitrary COLMAP-like world and converted to OpenCV world-to-camera,
-    come back centred on the look-at point, +z up, at mean distance 4, and equal to the truth up to a rotation about z."""
+    come back centred on the look-at point, +z up, at mean distance 4, and equal to the truth up to a rotation."""
     rng = np.random.default_rng(4)
     truth = orbit(20, [0.0, 0.0, 0.0], 4.0, rng)
     r, s, t = random_rotation(rng), 0.37, np.array([5.0, -3.0, 1.0])
@@ -254,13 +255,15 @@ def test_written_dataset_loads_and_trains(processed, small_config, tmp_path):
     assert meta["camera_model"] == "OPENCV" and meta["w"] == meta["h"] == RESOLUTION
     assert meta["aabb_scale"] == 4 and meta["process_data"]["unregistered"] == []
     assert abs(meta["fl_x"] / (0.5 * RESOLUTION / np.tan(np.pi / 6)) - 1) < 0.01  # the true 60-degree focal length
-    assert sorted(p.name for p in (out / "images").iterdir()) == sorted(Path(f["file_path"]).name for f in meta["frames"])
+    written = sorted(Path(f["file_path"]).name for f in meta["frames"])
+    assert sorted(p.name for p in (out / "images").iterdir()) == written
     assert not (out / "colmap" / "database.db").exists() and (out / "colmap" / "sparse" / "0" / "cameras.bin").is_file()
     ds = load_dataset(out, "train")
     assert ds.images.shape[1:] == (RESOLUTION, RESOLUTION, 4) and bool((ds.images[..., 3] == 1).all())
     assert ds.cameras.distortion is not None and ds.aabb.tolist() == [[-6.0] * 3, [6.0] * 3]
     assert len(load_dataset(out, "test")) == len(range(0, len(meta["frames"]), 8))
-    summary = train(small_config("ngp-occ", out, 3, downscale=4), tmp_path / "run", quiet=True)  # 48 px: a quick validation
+    # 48 px, so that the validation render is quick
+    summary = train(small_config("ngp-occ", out, 3, downscale=4), tmp_path / "run", quiet=True)
     assert summary["steps"] == 3 and summary["stopped_by"] == "max_steps" and np.isfinite(summary["final_val_psnr"])
 
 

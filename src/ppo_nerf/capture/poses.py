@@ -9,7 +9,8 @@ in a world laid out like Blender's (:mod:`ppo_nerf.data.instant_ngp`):
 2. centre: the point the cameras look at, the least-squares closest point to every optical axis
    (:func:`look_at_point`), goes to the origin;
 3. orient: the mean of the cameras' up vectors goes to +z (:func:`rotation_to_z`), so that
-   orbits (``render``, the viewer) circle the scene as in Blender;
+   orbits (``render``, the viewer) circle the scene as in Blender (where the up vectors cancel
+   out, COLMAP's axes stay);
 4. scale: the mean distance of the cameras from the centre becomes ``CAMERA_RADIUS`` = 4, the
    radius of ``make-scene``'s cameras and of instant-ngp's ``colmap2nerf`` ("NeRF sized"), so the
    object of an orbit capture sits about where the Blender box [-1.5, 1.5]^3 expects it;
@@ -105,7 +106,8 @@ def choose_aabb_scale(positions: np.ndarray) -> int:
 
 @dataclass
 class Normalization:
-    """The similarity that took COLMAP's world to the dataset's: ``x_world = scale * rotation @ (x_colmap - centre)``."""
+    """The similarity that took COLMAP's world to the dataset's:
+    ``x_world = scale * rotation @ (x_colmap - centre)``."""
 
     centre: np.ndarray  # (3,) in COLMAP's world
     rotation: np.ndarray  # (3, 3)
@@ -125,7 +127,8 @@ def normalize_poses(w2c_opencv: np.ndarray) -> tuple[np.ndarray, Normalization]:
     in the OpenGL convention, centred, +z up and scaled (steps 1-5 of the module docstring)."""
     c2w = opencv_to_opengl(world_to_camera_to_c2w(w2c_opencv))
     centre = look_at_point(c2w)
-    rot = rotation_to_z(c2w[:, :3, 1].mean(axis=0)) if len(c2w) else np.eye(3)
+    up = c2w[:, :3, 1].mean(axis=0)
+    rot = rotation_to_z(up) if np.linalg.norm(up) > 1e-6 else np.eye(3)  # up vectors that cancel: COLMAP's axes
     mean_dist = float(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1).mean())
     scale = CAMERA_RADIUS / mean_dist if mean_dist > 0 else 1.0
     out = c2w.copy()

@@ -8,9 +8,9 @@ the room hits it, so a view of the object in the room is opaque at every pixel.
 The surfaces carry a value-noise texture of five octaves (lattice periods 1 to 1/16 units, each
 face its own lattice), steepened to high contrast and coloured through three independent noise
 channels: detail at every scale and no repetition, so SIFT finds many features that match one way
-only (a checkerboard would match itself shifted). Each face has its own brightness (floor 1, walls 0.9 and 0.8, ceiling 0.7) and
-no lighting or shadow: the room's colour does not depend on the view, as a NeRF's diffuse
-surroundings should not.
+only (a checkerboard would match itself shifted). Each face has its own brightness (floor 1,
+walls 0.9 and 0.8, ceiling 0.7) and no lighting or shadow: the room's colour does not depend on
+the view (a diffuse surrounding).
 """
 
 from __future__ import annotations
