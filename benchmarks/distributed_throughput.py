@@ -9,7 +9,7 @@ table's gradient is.
   `torchrun --standalone --nproc_per_node N`, alternating, --rounds times each; the global rays per
   second from each run's train_summary.json; medians and their ratio. torchrun gives each rank one
   thread (OMP_NUM_THREADS=1) where the environment sets none; the 1-process run uses torch's default.
-- allreduce: gloo all-reduce of the field's gradients (the hash table at T=2^19 and 2^15, the MLPs)
+- allreduce: gloo (NCCL with --device cuda) all-reduce of the field's gradients (the hash table at T=2^19 and 2^15, the MLPs)
   between N processes on loopback, median of 10 after 2 warm-ups.
 - touched rows: the share of hash-table rows with a non-zero gradient after one training step at the
   preset's batch (a fresh field, and with --run a trained one): what a row-sparse all-reduce would send.
@@ -43,7 +43,7 @@ def free_port() -> int:
 # ---------------------------------------------------------------- throughput
 def train_once(args, nproc: int, out: Path) -> dict:
     train = ["train", "--data", str(args.data), "--preset", args.preset, "--downscale", str(args.downscale),
-             "--max-steps", str(args.steps), "--device", "cpu", "--seed", "0", "--output", str(out), "--overwrite"]
+             "--max-steps", str(args.steps), "--device", args.device, "--seed", "0", "--output", str(out), "--overwrite"]
     if nproc == 1:
         cmd = [sys.executable, "-m", "ppo_nerf"] + train
     else:
@@ -75,17 +75,23 @@ def throughput(args) -> dict:
 
 
 # ---------------------------------------------------------------- all-reduce
-def _allreduce_worker(rank: int, world: int, port: int, sizes: dict, reps: int, queue) -> None:
+def _allreduce_worker(rank: int, world: int, port: int, sizes: dict, reps: int, queue, cuda: bool) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    device = torch.device("cuda", rank) if cuda else torch.device("cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    dist.init_process_group("nccl" if cuda else "gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank,
+                            world_size=world)
     out = {}
     for name, n in sizes.items():
-        t = torch.randn(n)
+        t = torch.randn(n, device=device)
         times = []
         for i in range(reps + 2):
             dist.barrier()
             t0 = time.perf_counter()
             dist.all_reduce(t)
+            if cuda:
+                torch.cuda.synchronize(device)
             if i >= 2:
                 times.append(time.perf_counter() - t0)
         out[name] = {"floats": n, "mib": n * 4 / 2 ** 20, "median_ms": 1e3 * statistics.median(times)}
@@ -94,7 +100,7 @@ def _allreduce_worker(rank: int, world: int, port: int, sizes: dict, reps: int, 
     dist.destroy_process_group()
 
 
-def allreduce(nproc: int) -> dict:
+def allreduce(nproc: int, cuda: bool = False) -> dict:
     from ppo_nerf.encodings.hash_grid import HashGridConfig
     from ppo_nerf.encodings.hash_grid_reference import compute_layout
 
@@ -106,14 +112,15 @@ def allreduce(nproc: int) -> dict:
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     port = free_port()
-    procs = [ctx.Process(target=_allreduce_worker, args=(r, nproc, port, sizes, 10, queue)) for r in range(nproc)]
+    procs = [ctx.Process(target=_allreduce_worker, args=(r, nproc, port, sizes, 10, queue, cuda)) for r in range(nproc)]
     for p in procs:
         p.start()
     result = queue.get(timeout=600)
     for p in procs:
         p.join(timeout=60)
     for name, r in result.items():
-        print(f"all-reduce {name}: {r['mib']:.1f} MiB in {r['median_ms']:.1f} ms (gloo, {nproc} processes)", flush=True)
+        print(f"all-reduce {name}: {r['mib']:.1f} MiB in {r['median_ms']:.1f} ms ({'nccl' if cuda else 'gloo'}, "
+              f"{nproc} processes)", flush=True)
     return result
 
 
@@ -169,16 +176,20 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--nproc", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="the train commands' --device; cuda: NCCL all-reduce, one GPU per "
+                    "process (a GPU machine's protocol)")
     ap.add_argument("--run", default=None, help="a trained run of the preset, for the touched rows of a trained field")
     ap.add_argument("--skip", default="", help="comma-separated: throughput, allreduce, touched")
     ap.add_argument("--output", required=True)
     args = ap.parse_args()
     skip = set(filter(None, args.skip.split(",")))
     report = {"command": " ".join([Path(sys.argv[0]).as_posix()] + sys.argv[1:]), "preset": args.preset,
+              "device": args.device, "gpus": [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())],
               "downscale": args.downscale, "steps": args.steps, "nproc": args.nproc,
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, "torch": torch.__version__}
     if "allreduce" not in skip:
-        report["allreduce"] = allreduce(args.nproc)
+        report["allreduce"] = allreduce(args.nproc, cuda=args.device.startswith("cuda"))
+        report["allreduce_backend"] = "nccl" if args.device.startswith("cuda") else "gloo"
     if "touched" not in skip:
         report["touched_rows"] = touched_rows(args)
     if "throughput" not in skip:
