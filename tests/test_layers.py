@@ -32,7 +32,7 @@ LAYERS = [
     ["ppo_nerf.web"],
     ["ppo_nerf.bench"],
     # 10: the command line
-    ["ppo_nerf.cli", "ppo_nerf.__main__"],
+    ["ppo_nerf.cli", "ppo_nerf.commands", "ppo_nerf.__main__"],
 ]
 """Bottom up. A module belongs to the deepest entry that is it or a package above it."""
 

@@ -1,0 +1,221 @@
+"""What each `ppo-nerf` subcommand does: thin functions over the library, one per command, each
+returning its exit code (cli.py parses the arguments and turns errors into one line)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from ppo_nerf.errors import PPONeRFError
+
+EXIT_DONE, EXIT_FAILURE, EXIT_USER_ERROR, EXIT_SIGINT, EXIT_SIGTERM = 0, 1, 2, 130, 143
+
+
+def cmd_make_scene(args) -> int:
+    from ppo_nerf.data.scene_generator import make_environment_scene, make_scene
+
+    n, res, t = args.views, args.resolution or (192 if args.environment else 64), time.perf_counter()
+    if args.environment:  # one transforms.json (instant-ngp), every 8th view a test view
+        out, what = make_environment_scene(args.output, n_views=n, resolution=res, seed=args.seed), "views in a room"
+    else:
+        out, what = make_scene(args.output, n_train=n, n_val=max(2, n // 12), n_test=max(4, n // 8), resolution=res,
+                               seed=args.seed), "train views"
+    print(f"wrote a procedural scene ({n} {what}, {res}x{res}) to {out} in {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def cmd_process_data(args) -> int:
+    from ppo_nerf.capture.process import ProcessConfig, process_data
+
+    flags = ("output", "images", "video", "frames", "max_size", "matcher", "min_registered", "overwrite", "seed",
+             "verbose")
+    print(process_data(ProcessConfig(**{k: getattr(args, k) for k in flags}), log=print).summary())
+    return 0
+
+
+def _set_budget(cfg, args) -> None:
+    if args.max_steps is not None:
+        cfg.train.max_steps = args.max_steps
+        cfg.train.max_time = args.max_time
+    elif args.max_time is not None:
+        cfg.train.max_steps = 10 ** 9  # the time budget decides
+        cfg.train.max_time = args.max_time
+    if args.keep_every is not None:
+        cfg.train.keep_every = args.keep_every
+
+
+def build_train_config(args):
+    from ppo_nerf.configs import preset
+
+    if args.data is None or args.preset is None:
+        raise PPONeRFError("train needs --data and --preset (or --resume RUN to continue a run)")
+    cfg = preset(args.preset)
+    cfg.data = str(args.data)
+    cfg.downscale = args.downscale if args.downscale is not None else 1
+    cfg.seed = args.seed if args.seed is not None else 0
+    cfg.device = args.device
+    _set_budget(cfg, args)
+    if args.log2_hashmap_size is not None:
+        cfg.model.ngp.grid.log2_hashmap_size = args.log2_hashmap_size
+    return cfg
+
+
+def resume_config(args):
+    """The run's own config with the new budget; a flag that would make it another run is an error."""
+    from ppo_nerf.pipeline import load_config
+
+    run = Path(args.resume)
+    cfg = load_config(run)
+    if args.output is not None and Path(args.output).resolve() != run.resolve():
+        raise PPONeRFError(f"--resume {run} trains into that run folder; drop --output {args.output}")
+    if args.preset is not None and args.preset != cfg.method:
+        raise PPONeRFError(f"--resume {run}: the run is {cfg.method!r}, not --preset {args.preset!r}")
+    if args.data is not None and Path(args.data).resolve() != Path(cfg.data).resolve():
+        raise PPONeRFError(f"--resume {run}: the run trains on {cfg.data}, not --data {args.data}")
+    for flag, given, have in (("--downscale", args.downscale, cfg.downscale), ("--seed", args.seed, cfg.seed),
+                              ("--log2-hashmap-size", args.log2_hashmap_size, cfg.model.ngp.grid.log2_hashmap_size)):
+        if given is not None and given != have:
+            raise PPONeRFError(f"--resume {run}: the run has {flag} {have}; it cannot change on resume")
+    if args.overwrite:
+        raise PPONeRFError("--resume continues a run; --overwrite would start it anew: give one of them")
+    cfg.device = args.device
+    _set_budget(cfg, args)
+    return cfg
+
+
+def cmd_train(args) -> int:
+    from ppo_nerf.engine.trainer import EXIT_CODES, train
+
+    if args.resume is not None:
+        cfg, out, resume = resume_config(args), Path(args.resume), True
+    else:
+        if args.output is None:
+            raise PPONeRFError("train needs --output RUN (or --resume RUN to continue a run)")
+        cfg, out, resume = build_train_config(args), Path(args.output), False
+        if (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()) and not args.overwrite:
+            raise PPONeRFError(f"{out}: already holds a trained run (continue it with --resume {out}, pass "
+                               f"--overwrite to train over it, or pick another --output)")
+    preview = None
+    if args.view:
+        if cfg.model.field_type != "ngp":
+            raise PPONeRFError(f"--view: the web viewer shows hash-grid presets, not {args.preset!r}")
+        from ppo_nerf.web.live import LivePreview
+
+        preview = LivePreview(out, cfg, host=args.host, port=args.port, every=args.view_every,
+                              open_browser=not args.no_browser)
+    try:
+        summary = train(cfg, out, on_step=preview, resume=resume)
+    finally:
+        if preview is not None:
+            preview.close()
+    return EXIT_CODES.get(summary["stopped_by"], EXIT_DONE)
+
+
+def cmd_export(args) -> int:
+    from ppo_nerf.web.export import export_run, format_summary
+
+    print(format_summary(export_run(Path(args.run), Path(args.output), early_termination=args.early_termination,
+                                    precision=args.precision, include_source=args.include_source)))
+    return 0
+
+
+def cmd_view(args) -> int:
+    from ppo_nerf.web.bundle import check_bundle
+    from ppo_nerf.web.live import bundle_for_run, serve_until_interrupted
+
+    bundle = Path(args.bundle) if args.bundle else bundle_for_run(Path(args.run))
+    check_bundle(bundle)
+    serve_until_interrupted(bundle, host=args.host, port=args.port, open_browser=not args.no_browser)
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from ppo_nerf.eval.evaluate import evaluate
+
+    evaluate(Path(args.run), Path(args.output), data=args.data, split=args.split, device=args.device,
+             max_views=args.max_views, save_images=not args.no_images, lpips_net=args.lpips_net)
+    return 0
+
+
+def cmd_samplers(args) -> int:
+    from ppo_nerf.eval.fronts import compare_samplers
+
+    if not (Path(args.run) / "config.json").is_file():
+        raise PPONeRFError(f"{args.run}: not a run folder (no config.json)")
+    compare_samplers(Path(args.run), Path(args.output), data=args.data, split=args.split, max_views=args.max_views,
+                     device=args.device, command=" ".join(["ppo-nerf"] + list(sys.argv[1:] if args.argv is None
+                                                                             else args.argv)))
+    print(f"wrote {Path(args.output) / 'samplers.json'} and {Path(args.output) / 'pareto.png'}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from ppo_nerf.eval.render import render
+
+    render(Path(args.run), Path(args.output), device=args.device, c2w=args.c2w, width=args.width,
+           height=args.height, fov_x=args.fovx, n_frames=args.frames, fps=args.fps)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from ppo_nerf.bench.run import bench
+
+    results = bench(args.data, args.presets, args.output, downscale=args.downscale, max_time=args.max_time,
+                    max_steps=args.max_steps, eval_views=args.eval_views, device=args.device, seed=args.seed,
+                    command=["ppo-nerf"] + list(sys.argv[1:] if args.argv is None else args.argv),
+                    figures=not args.no_figures, nproc=args.nproc)
+    failed = [r["preset"] for r in results["presets"] if r.get("error")]
+    if failed:
+        print(f"ppo-nerf bench: {len(failed)} of {len(results['presets'])} presets failed: {', '.join(failed)} "
+              f"(see {Path(args.output) / 'results.json'})", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from ppo_nerf.configs import preset
+    from ppo_nerf.data.scene_generator import make_scene
+    from ppo_nerf.engine.trainer import train
+    from ppo_nerf.eval.evaluate import evaluate
+    from ppo_nerf.eval.render import render
+
+    root = Path(args.output)
+    scene = root / "scene"
+    run = root / f"run-{args.preset}"
+    print(f"[1/5] making a procedural scene in {scene}")
+    make_scene(scene, n_train=60, n_val=4, n_test=8, resolution=args.resolution, seed=0)
+    print(f"[2/5] training {args.preset} for {args.max_time:.0f} s on {args.device} -> {run}")
+    cfg = preset(args.preset)
+    cfg.data, cfg.device = str(scene), args.device
+    cfg.train.max_steps, cfg.train.max_time = 10 ** 9, args.max_time
+    train(cfg, run)
+    print("[3/5] evaluating on the test views")
+    report = evaluate(run, run / "eval" / "test.json", device=args.device)
+    print("[4/5] rendering an orbit video")
+    video = render(run, run / "orbit.mp4", device=args.device, n_frames=48)
+    bundle = None
+    if cfg.model.field_type == "ngp":
+        print("[5/5] exporting the web bundle")
+        from ppo_nerf.web.export import export_run, format_summary
+
+        bundle = run / "bundle"
+        print(format_summary(export_run(run, bundle)))
+    else:
+        print(f"[5/5] no web bundle: {args.preset} is not a hash-grid preset")
+    r = report["results"]
+    print("\ndone:")
+    print(f"  scene        {scene}")
+    print(f"  run          {run}   (TensorBoard: tensorboard --logdir {run})")
+    print(f"  metrics      {run / 'eval' / 'test.json'}   PSNR {r['psnr']:.2f} dB, "
+          f"{r['samples_per_ray']:.1f} samples/ray, {r['render_seconds_per_image']:.3f} s/image")
+    print(f"  test renders {run / 'eval' / 'test_images'}")
+    print(f"  video        {video}")
+    if bundle is not None:
+        print(f"  web bundle   {bundle}   (ppo-nerf view --bundle {bundle})")
+    if bundle is not None and not args.no_view:
+        from ppo_nerf.web.live import serve_until_interrupted
+
+        serve_until_interrupted(bundle, host=args.host, port=args.port, open_browser=not args.no_browser,
+                                fallback=True)
+    return 0
