@@ -244,6 +244,9 @@ def test_pose_recovery_from_environment_views(env_scene, processed):
     summary = stdout.strip().splitlines()[-1]
     assert f"registered {registered} of {VIEWS} images" in summary and "mean reprojection error" in summary
     assert " s (" in summary and "transforms.json" in summary
+    record = json.loads((out / "process_data.json").read_text())
+    assert record["registered"] == registered and record["n_images"] == VIEWS and record["seconds"]["total"] > 0
+    assert record["mean_reprojection_error_px"] < 1.0 and record["pycolmap"]
 
 
 @needs_pycolmap

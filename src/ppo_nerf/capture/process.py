@@ -14,10 +14,13 @@ The output folder (docs/captures.md):
   and ``process_data`` (what was registered, the error, the matcher, pycolmap's version);
 - ``images/``: the registered images as 8-bit RGB PNG at the one size;
 - ``colmap/sparse/0/``: COLMAP's model (``cameras.bin``, ``images.bin``, ``points3D.bin``).
+- ``process_data.json``: the counts, the mean reprojection error, the time of each step, the settings
+  and the pycolmap version.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,6 +86,19 @@ class ProcessResult:
     size: tuple[int, int]
     aabb_scale: int
     seconds: dict[str, float] = field(default_factory=dict)  # images or frames, features, matching, mapping, total
+
+    def record(self, cfg: ProcessConfig) -> dict:
+        """``process_data.json``: this result, the settings and the versions that made it."""
+        import platform
+
+        import pycolmap
+
+        return {"source": str(cfg.images if cfg.images is not None else cfg.video), "matcher": cfg.matcher,
+                "frames": cfg.frames, "max_size": cfg.max_size, "seed": cfg.seed, "n_images": self.n_images,
+                "registered": len(self.registered), "unregistered": self.unregistered,
+                "mean_reprojection_error_px": self.mean_reprojection_error, "size": list(self.size),
+                "aabb_scale": self.aabb_scale, "seconds": self.seconds, "pycolmap": pycolmap.__version__,
+                "machine": {"platform": platform.platform(), "cpus": os.cpu_count()}}
 
     def summary(self) -> str:
         steps = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items() if k != "total")
@@ -155,9 +171,12 @@ def process_data(cfg: ProcessConfig, log: Callable[[str], None] | None = None) -
         (tmp / "colmap" / "database.db").unlink(missing_ok=True)
         write_json(tmp / "transforms.json", transforms_json(sfm, registered, c2w, norm, failed, cfg))
         seconds["total"] = time.perf_counter() - t0
-    return ProcessResult(output=output, n_images=len(names), registered=registered, unregistered=failed,
-                         mean_reprojection_error=sfm.mean_reprojection_error, size=(sfm.width, sfm.height),
-                         aabb_scale=norm.aabb_scale, seconds=seconds)
+        result = ProcessResult(output=output, n_images=len(names), registered=registered, unregistered=failed,
+                               mean_reprojection_error=sfm.mean_reprojection_error, size=(sfm.width, sfm.height),
+                               aabb_scale=norm.aabb_scale, seconds=seconds)
+        # How these poses were made, beside them: the counts, the fit, the times, the settings.
+        write_json(tmp / "process_data.json", result.record(cfg))
+    return result
 
 
 def transforms_json(sfm: SfMResult, names: list[str], c2w: np.ndarray, norm: Normalization,
