@@ -9,7 +9,8 @@ only thing that changes, the fronts say which sampler buys more quality per samp
   the agent's own code path;
 - rule: the closed-form transmittance rule on the same grid opacities the agent reads
   (samplers/transmittance_rule.py) at several (tau, epsilon);
-- policy: the agent at several thresholds, with and without early termination, and without its gate.
+- policy: the agent at several thresholds, with and without early termination, gated by the grid
+  (whatever the run trained with), and at a few thresholds without the gate.
 The gate and policy points exist for PPO runs only.
 """
 
@@ -98,11 +99,11 @@ def variants(sampler: Sampler, sweep: SweepConfig) -> Iterator[tuple[str, dict, 
     if ppo is None:
         return
     # threshold -1: every probability passes, so the mask is the gate (decidable intervals) alone
-    yield "gate", {"early_termination": 0.0}, _with(ppo, threshold=-1.0, early_termination=0.0)
+    yield "gate", {"early_termination": 0.0}, _with(ppo, threshold=-1.0, early_termination=0.0, occupancy_gate=True)
     for th in sweep.policy_thresholds:
         for et in (0.0, sweep.policy_early_termination):
             yield "policy", {"threshold": th, "early_termination": et, "gate": True}, \
-                _with(ppo, threshold=th, early_termination=et)
+                _with(ppo, threshold=th, early_termination=et, occupancy_gate=True)
     for th in sweep.ungated_thresholds:
         yield "policy", {"threshold": th, "early_termination": 0.0, "gate": False}, \
             _with(ppo, threshold=th, early_termination=0.0, occupancy_gate=False)
