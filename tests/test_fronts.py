@@ -86,3 +86,18 @@ def test_cli_writes_both_files_and_refuses_a_non_run(tiny_ppo_run, tmp_path, cap
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nothing" in err[0] and "not a run folder" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_the_gate_is_the_grid_even_for_a_run_trained_without_it(tiny_scene, tmp_path, small_config):
+    run = tmp_path / "ungated"
+    train(small_config("ppo-nerf", tiny_scene, 8, **{"model.sampler.ppo.occupancy_gate": False}), run, quiet=True)
+    sweep = SweepConfig(early_terminations=(0.0,), rule_taus=(0.1,), rule_epsilons=(1e-2,), policy_thresholds=(0.5,),
+                        ungated_thresholds=(0.5,))
+    report = compare_samplers(run, tmp_path / "out", max_views=1, device="cpu", sweep=sweep, plot=False,
+                              print_fn=lambda line: None)
+    gate, = _points(report, "gate")
+    grid, = _points(report, "occupancy")
+    assert gate["samples_per_ray"] == grid["samples_per_ray"]
+    gated, = _points(report, "policy", gate=True, early_termination=0.0)
+    ungated, = _points(report, "policy", gate=False)
+    assert gated["samples_per_ray"] <= ungated["samples_per_ray"]
