@@ -125,8 +125,8 @@ def wrap(model: Model, optimizer: torch.optim.Optimizer, device: torch.device) -
 
     collectives.broadcast_module_(model)
     params = [p for g in optimizer.param_groups for p in g["params"]]
-    return DistributedDataParallel(FieldStep(model, params), device_ids=[device] if device.type == "cuda" else None,
-                                   broadcast_buffers=False)
+    # FieldStep holds parameters only, no buffers: nothing for DDP to sync in each forward.
+    return DistributedDataParallel(FieldStep(model, params), device_ids=[device] if device.type == "cuda" else None)
 
 
 def rank0_clock(elapsed: float, signum: Optional[int]) -> tuple[float, Optional[int]]:
