@@ -14,7 +14,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from ppo_nerf.capture.photos import first_line, fit_size, resize_rgb, save_png
+from ppo_nerf.capture.photos import first_line, fit_size, resize_rgb
+from ppo_nerf.data.images import write_png
 from ppo_nerf.errors import PPONeRFError
 
 PLUGIN = "FFMPEG"
@@ -91,7 +92,7 @@ def extract_frames(path: Path, n_frames: int, max_size: int | None, out_dir: Pat
     for i, frame in enumerate(_frames(path)):
         if i in wanted:
             name = f"frame_{i:05d}.png"
-            save_png(out_dir / name, resize_rgb(frame, size))
+            write_png(out_dir / name, resize_rgb(frame, size))
             names.append(name)
     if len(names) != len(chosen):  # the second decode ended early: the file changed, or ffmpeg gave up
         raise PPONeRFError(f"{path}: the video gave {len(scores)} frames once and fewer the second time")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ppo_nerf.data.images import write_png
 from ppo_nerf.errors import PPONeRFError
 
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
@@ -112,13 +113,6 @@ def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.asarray(Image.fromarray(rgb).resize(tuple(size), Image.Resampling.LANCZOS))
 
 
-def save_png(path: Path, rgb: np.ndarray) -> None:
-    """uint8 RGB as an 8-bit PNG (Pillow, compress level 3: a quarter of level 9's time, a little larger)."""
-    from PIL import Image
-
-    Image.fromarray(rgb).save(path, format="PNG", compress_level=3)
-
-
 @dataclass
 class PhotoSet:
     """The photos of ``--images DIR`` after the checks: their paths in natural order and the one size of the copies."""
@@ -140,7 +134,7 @@ def write_copies(photos: PhotoSet, out_dir: Path) -> list[str]:
     names = []
     for p in photos.paths:
         name = f"{p.stem}.png"
-        save_png(out_dir / name, load_rgb(p, photos.size))
+        write_png(out_dir / name, load_rgb(p, photos.size))
         names.append(name)
     return names
 

@@ -145,7 +145,8 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
                     out = model.render_rays(rays, bg)
                     loss = model.training_loss(out, target)
                 optimizer.zero_grad(set_to_none=True)
-                finite = bool(torch.isfinite(loss))
+                loss_finite = bool(torch.isfinite(loss))
+                finite = loss_finite
                 if finite or step_fn is not None:
                     # Under DDP every rank joins the all-reduce, a non-finite loss too: the mean gradient
                     # is then non-finite on every rank, and every rank skips the step alike.
@@ -169,7 +170,7 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
 
                 # Over every rank: the mean loss, the samples and rays of the whole (global) batch.
                 loss_value, loss_finite, n_samples, step_rays = distributed.global_step_stats(
-                    float(loss.detach()), bool(torch.isfinite(loss)), int(out["samples_per_ray"].sum()), p.n_rays)
+                    float(loss.detach()), loss_finite, int(out["samples_per_ray"].sum()), p.n_rays)
                 p.rays_seen += step_rays
                 if finite and loss_finite:
                     window.add(loss_value, n_samples, step_rays)

@@ -7,7 +7,6 @@ each rendered image, its error map and its samples-per-pixel map.
 from __future__ import annotations
 
 import statistics
-import time
 from pathlib import Path
 from typing import Optional
 
@@ -17,9 +16,9 @@ import torch
 from ppo_nerf.data.dataset import load_dataset
 from ppo_nerf.data.images import to_uint8, write_png
 from ppo_nerf.eval.heat_maps import ERROR_VMAX, SAMPLES_VMAX, heat_map
-from ppo_nerf.eval.memory import peak_memory_mb, reset_peak, synchronize
+from ppo_nerf.eval.memory import peak_memory_mb, reset_peak
 from ppo_nerf.eval.metrics import LPIPS, psnr, ssim
-from ppo_nerf.eval.render import render_view
+from ppo_nerf.eval.render import render_view, timed_render_view
 from ppo_nerf.files import write_json
 from ppo_nerf.pipeline import load_run, resolve_device
 
@@ -58,11 +57,8 @@ def evaluate(run_dir: Path, output: Path, data: Optional[str] = None, split: str
     # One warm-up render so the first timing does not include one-off allocation and kernel selection.
     render_view(model, dataset.cameras, 0, aabb, background, chunk=cfg.train.render_chunk)
     for i in range(n_views):
-        synchronize(dev)
-        t = time.perf_counter()
-        out = render_view(model, dataset.cameras, i, aabb, background, chunk=cfg.train.render_chunk)
-        synchronize(dev)
-        seconds.append(time.perf_counter() - t)
+        out, secs = timed_render_view(model, dataset.cameras, i, aabb, background, cfg.train.render_chunk, dev)
+        seconds.append(secs)
         pred, gt = out["rgb"], targets[i]
         rec = {"name": dataset.names[i], "psnr": psnr(pred, gt), "ssim": ssim(pred, gt),
                "samples_per_ray": float(out["samples_per_ray"].float().mean()), "render_seconds": seconds[-1]}

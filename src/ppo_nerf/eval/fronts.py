@@ -19,7 +19,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import statistics
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Optional
@@ -28,9 +27,8 @@ import torch
 
 from ppo_nerf.data.dataset import load_dataset
 from ppo_nerf.errors import PPONeRFError
-from ppo_nerf.eval.memory import synchronize
 from ppo_nerf.eval.metrics import psnr, ssim
-from ppo_nerf.eval.render import render_view
+from ppo_nerf.eval.render import render_view, timed_render_view
 from ppo_nerf.files import write_json
 from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run, resolve_device
@@ -134,11 +132,8 @@ def compare_samplers(run_dir: Path, output: Path, data: Optional[str] = None, sp
         render_view(m, dataset.cameras, 0, aabb, background, chunk=chunk)  # warm-up: allocation, kernel choice
         psnrs, ssims, spr, secs = [], [], [], []
         for i in range(n_views):
-            synchronize(dev)
-            t = time.perf_counter()
-            out = render_view(m, dataset.cameras, i, aabb, background, chunk=chunk)
-            synchronize(dev)
-            secs.append(time.perf_counter() - t)
+            out, seconds = timed_render_view(m, dataset.cameras, i, aabb, background, chunk, dev)
+            secs.append(seconds)
             psnrs.append(psnr(out["rgb"], targets[i]))
             ssims.append(ssim(out["rgb"], targets[i]))
             spr.append(float(out["samples_per_ray"].float().mean()))

@@ -4,6 +4,7 @@ or an orbit video (`ppo-nerf render`, .mp4 through imageio-ffmpeg)."""
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -14,6 +15,7 @@ from tqdm.auto import tqdm
 from ppo_nerf.data.cameras import Cameras, c2w_problem, camera_rays, focal_from_fov, orbit_cameras
 from ppo_nerf.data.images import to_uint8, write_png
 from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.eval.memory import synchronize
 from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import load_run, resolve_device
@@ -41,6 +43,17 @@ def render_view(model: Model, cameras: Cameras, index: int, aabb: torch.Tensor, 
     return {"rgb": torch.cat(parts["rgb"]).view(h, w, 3).clamp(0, 1), "depth": torch.cat(parts["depth"]).view(h, w),
             "opacity": torch.cat(parts["opacity"]).view(h, w),
             "samples_per_ray": torch.cat(parts["samples_per_ray"]).view(h, w)}
+
+
+def timed_render_view(model: Model, cameras: Cameras, index: int, aabb: torch.Tensor, background: torch.Tensor,
+                      chunk: int, device: torch.device) -> tuple[dict[str, torch.Tensor], float]:
+    """``render_view`` and its seconds, the device synchronised on both sides (what eval and the
+    sampler comparison report as render time per image)."""
+    synchronize(device)
+    t = time.perf_counter()
+    out = render_view(model, cameras, index, aabb, background, chunk=chunk)
+    synchronize(device)
+    return out, time.perf_counter() - t
 
 
 def parse_c2w(text: str) -> torch.Tensor:

@@ -74,6 +74,15 @@ class OccupancyGridSampler(Sampler):
     def occupied(self, x: torch.Tensor) -> torch.Tensor:
         return self.binary[self.cell_index(x)]
 
+    def along(self, rays: RayBundle, starts: torch.Tensor, ends: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The grid at the midpoints of dense intervals (R, K): occupied (bool, and only where the
+        interval has positive length) and the cell's EMA opacity (0 where it has none)."""
+        valid = ends > starts
+        cells = self.cell_index(rays.midpoints(starts, ends).reshape(-1, 3))
+        occupied = self.binary[cells].view_as(starts) & valid
+        alpha = torch.where(valid, self.occs[cells].view_as(starts), torch.zeros_like(starts))
+        return occupied, alpha
+
     @torch.no_grad()
     def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
         starts, ends = uniform_bins(rays, self.cfg.n_bins, self.training)

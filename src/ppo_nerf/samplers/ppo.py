@@ -183,10 +183,7 @@ class PPOSampler(Sampler):
         starts, ends = uniform_bins(rays, self.cfg.n_bins, jitter)
         valid = ends > starts
         if self.uses_grid:
-            pts = rays.midpoints(starts, ends)  # (R, K, 3)
-            cells = self.grid.cell_index(pts.reshape(-1, 3))
-            occupied = self.grid.binary[cells].view_as(starts) & valid
-            grid_alpha = torch.where(valid, self.grid.occs[cells].view_as(starts), torch.zeros_like(starts))
+            occupied, grid_alpha = self.grid.along(rays, starts, ends)
         else:
             occupied, grid_alpha = valid, torch.zeros_like(starts)
         return RayBins(starts, ends, valid, occupied, grid_alpha)

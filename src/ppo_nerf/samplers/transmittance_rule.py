@@ -41,9 +41,6 @@ class TransmittanceRuleSampler(Sampler):
     @torch.no_grad()
     def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
         starts, ends = uniform_bins(rays, self.n_bins, jitter=False)
-        valid = ends > starts
-        cells = self.grid.cell_index(rays.midpoints(starts, ends).reshape(-1, 3))
-        occupied = self.grid.binary[cells].view_as(starts) & valid
-        alpha = torch.where(valid, self.grid.occs[cells].view_as(starts), torch.zeros_like(starts))
+        occupied, alpha = self.grid.along(rays, starts, ends)
         keep = rule_mask(alpha, occupied, self.tau, self.epsilon)
         return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.early_termination)
