@@ -90,7 +90,7 @@ class Reference:
         if mode not in self.cache:
             _, model = load_bundle(self.bundle, mode)
             cam = single_camera(torch.tensor(self.m["camera"]["c2w"]).view(4, 4), self.n, self.n, self.m["camera"]["fov_x"])
-            out = render_view(model, cam, 0, model.field.aabb, torch.tensor(self.m["scene"]["background"]))
+            out = render_view(model, cam, 0, model.space, torch.tensor(self.m["scene"]["background"]))
             self.cache[mode] = ((out["rgb"].numpy() * 255 + 0.5).astype(np.uint8),
                                 float(out["samples_per_ray"].float().mean()))
         return self.cache[mode]

@@ -65,7 +65,7 @@ def split_psnr(model, dataset, targets, background, views: int, chunk: int) -> d
     per = []
     with torch.no_grad():
         for i in range(views):
-            out = render_view(model, dataset.cameras, i, model.field.aabb, background, chunk=chunk)
+            out = render_view(model, dataset.cameras, i, model.space, background, chunk=chunk)
             per.append({"name": dataset.names[i], "psnr": float(psnr(out["rgb"], targets[i])),
                         "samples_per_ray": float(out["samples_per_ray"].float().mean())})
     return {"psnr": float(np.mean([p["psnr"] for p in per])),

@@ -85,3 +85,16 @@ def tiny_bundles(tiny_ppo_run, tmp_path_factory) -> dict:
     for precision in PRECISIONS:
         export_run(tiny_ppo_run, out / precision, precision=precision)
     return {precision: out / precision for precision in PRECISIONS}
+
+
+@pytest.fixture(scope="session")
+def tiny_environment_run(tmp_path_factory) -> Path:
+    """A ppo-nerf run of 40 steps on a small room scene (``make-scene --environment``, 32x32, 16 views):
+    unbounded, chosen from its ``aabb_scale`` 4. Made once per session."""
+    from ppo_nerf.data.scene_generator import make_environment_scene
+    from ppo_nerf.engine.trainer import train
+
+    scene = make_environment_scene(tmp_path_factory.mktemp("room"), n_views=16, resolution=32, seed=0)
+    run = tmp_path_factory.mktemp("room_run")
+    train(shrink_config("ppo-nerf", scene, 40), run, quiet=True)
+    return run

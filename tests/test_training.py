@@ -78,3 +78,32 @@ def test_max_time_stops_and_saves(tiny_scene, tmp_path, small_config):
 
 def test_presets_exist():
     assert {"ngp-occ", "ngp-uniform", "nerf"} <= set(PRESETS)
+
+
+def test_a_room_trains_unbounded_and_a_blender_scene_bounded(tiny_environment_run, tiny_ppo_run, tmp_path):
+    room = json.loads((tiny_environment_run / "config.json").read_text())["model"]
+    assert room["unbounded"] is True
+    assert json.loads((tiny_ppo_run / "config.json").read_text())["model"]["unbounded"] is False
+    _, model, _, _ = load_run(tiny_environment_run, torch.device("cpu"))
+    # the model's box is the room's inner box (aabb_scale 4: half-size 1.5 of the scene box's 6)
+    assert torch.allclose(model.field.aabb, torch.tensor([[-1.5] * 3, [1.5] * 3]))
+    assert model.space.unbounded and model.sampler.grid.unbounded
+    report = evaluate(tiny_environment_run, tmp_path / "room.json", device="cpu", quiet=True)
+    assert report["results"]["psnr"] > 8.0 and report["results"]["samples_per_ray"] > 0
+
+
+def test_unbounded_nerf_is_a_clear_error(tmp_path, small_config):
+    from ppo_nerf.data.scene_generator import make_environment_scene
+    from ppo_nerf.errors import TrainingError
+
+    scene = make_environment_scene(tmp_path / "room", n_views=8, resolution=16)
+    cfg = small_config("nerf", scene, 1)
+    cfg.model.unbounded = True
+    with pytest.raises(TrainingError, match="unbounded scene needs the hash-grid field"):
+        train(cfg, tmp_path / "run", quiet=True)
+    cfg.model.unbounded = None  # chosen from the data: the original NeRF stays in the scene box
+    from ppo_nerf.engine.trainer import scene_box
+    from ppo_nerf.data.dataset import load_dataset
+
+    data = load_dataset(scene, "train")
+    assert torch.equal(scene_box(cfg, data), data.aabb) and cfg.model.unbounded is False

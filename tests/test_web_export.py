@@ -151,10 +151,10 @@ def test_bundle_renders_like_the_run(tiny_ppo_run, bundle, bundle_f16, precision
     m = read_manifest(b)
     cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 24, 20, m["camera"]["fov_x"])
     bg = torch.ones(3)
-    ref = render_view(model, cam, 0, model.field.aabb, bg)
+    ref = render_view(model, cam, 0, model.space, bg)
     for mode in ("ppo", "occupancy", "uniform"):
         _, bm = load_bundle(b, mode)
-        out = render_view(bm, cam, 0, bm.field.aabb, bg)
+        out = render_view(bm, cam, 0, bm.space, bg)
         if mode == "ppo":
             assert float(psnr(out["rgb"], ref["rgb"])) > min_psnr
             assert out["samples_per_ray"].float().mean() <= ref["samples_per_ray"].float().mean() + 1e-6

@@ -64,7 +64,7 @@ def browser():
 def torch_render(bundle, mode, c2w, w, h, fov):
     _, model = load_bundle(bundle, mode)
     out = render_view(model, single_camera(torch.tensor(c2w, dtype=torch.float32).view(4, 4), w, h, fov), 0,
-                      model.field.aabb, torch.tensor(read_manifest(bundle)["scene"]["background"]))
+                      model.space, torch.tensor(read_manifest(bundle)["scene"]["background"]))
     return (out["rgb"].numpy() * 255 + 0.5).astype(np.uint8), float(out["samples_per_ray"].float().mean())
 
 
@@ -92,6 +92,44 @@ def test_browser_frame_matches_pytorch(request, precision, browser, mode, policy
     print(f"{precision} {mode} {policy}: browser vs PyTorch {value:.2f} dB, samples/px {state['samplesPerPixel']:.3f} "
           f"vs {ref_spp:.3f}")
     assert value >= MIN_PSNR, f"{precision} {mode}: browser vs PyTorch PSNR {value:.2f} dB"
+    assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
+    assert ref_spp > 0
+
+
+@pytest.fixture(scope="module")
+def room_bundle(tiny_environment_run, tmp_path_factory):
+    """The unbounded room run's q8 bundle: contraction, far plane and the contracted bins in GLSL. After 40
+    steps every cell is still occupied; half of them (at random) are emptied first, so that a cell looked up
+    anywhere but where PyTorch looks changes the samples."""
+    from ppo_nerf.eval.scene_info import read_scene_info
+    from ppo_nerf.pipeline import load_run
+    from ppo_nerf.web.export import export_model
+
+    cfg, model, step, _ = load_run(tiny_environment_run, torch.device("cpu"))
+    grid = model.sampler.grid
+    grid.binary.copy_(torch.rand(grid.binary.shape, generator=torch.Generator().manual_seed(0)) < 0.5)
+    out = tmp_path_factory.mktemp("room_bundle") / "bundle"
+    export_model(model, read_scene_info(tiny_environment_run), cfg.background, out, step, {"method": cfg.method})
+    return out
+
+
+@pytest.mark.parametrize("mode", ["ppo", "occupancy", "uniform"])
+def test_browser_renders_the_unbounded_room_like_pytorch(room_bundle, browser, mode):
+    m = read_manifest(room_bundle)
+    assert m["scene"]["unbounded"] is True
+    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
+    w, h = 40, 30
+    with BundleServer(room_bundle, port=0) as server:
+        page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, mode))
+        try:
+            state = page.wait_ready(TIMEOUT)
+            img = imageio.imread(io.BytesIO(page.snapshot_png()))
+        finally:
+            page.page.close()
+    ref, ref_spp = torch_render(room_bundle, mode, c2w, w, h, fov)
+    value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref / 255.0)))
+    print(f"room {mode}: browser vs PyTorch {value:.2f} dB, samples/px {state['samplesPerPixel']:.3f} vs {ref_spp:.3f}")
+    assert value >= MIN_PSNR, f"room {mode}: browser vs PyTorch PSNR {value:.2f} dB"
     assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
     assert ref_spp > 0
 

@@ -50,6 +50,10 @@ class ModelConfig:
     """How intervals along each ray are chosen."""
     auto_max_resolution: bool = True
     """Set the hash grid's N_max from the scene (image resolution and camera distance)."""
+    unbounded: Optional[bool] = None
+    """Contract the space around the scene (mip-NeRF 360) and march rays to a far plane, for real
+    captures and rooms; None chooses from the data at training time (unbounded where the instant-ngp
+    ``aabb_scale`` is above 1, the inner box then the scale-1 box) and saves the choice."""
 
 
 @dataclass

@@ -9,6 +9,7 @@ from ppo_nerf.rays import RayBundle, RaySamples
 from ppo_nerf.rendering import volume_render
 from ppo_nerf.samplers.base import Sampler
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
+from ppo_nerf.space import SceneSpace
 
 
 class Model(nn.Module):
@@ -20,6 +21,11 @@ class Model(nn.Module):
     def render_rays(self, rays: RayBundle, background: torch.Tensor) -> dict[str, torch.Tensor]:
         """rgb (R,3), opacity (R,), depth (R,), samples_per_ray (R,) (+ training extras)."""
         raise NotImplementedError
+
+    @property
+    def space(self) -> SceneSpace:
+        """The scene's box and whether space beyond it is contracted: what makes the model's rays."""
+        return self.field.space
 
     def density_fn(self, x: torch.Tensor) -> torch.Tensor:
         return self.field.density(x)

@@ -32,6 +32,8 @@ def resolve_device(name: str) -> torch.device:
 
 
 def build_model(cfg: RunConfig, aabb: torch.Tensor) -> Model:
+    """The model of ``cfg`` over the box ``aabb`` (2, 3): the scene box, or the inner box of an
+    unbounded scene (``cfg.model.unbounded``)."""
     m = cfg.model
     kind = m.sampler.kind
     if m.field_type == "nerf":
@@ -40,13 +42,14 @@ def build_model(cfg: RunConfig, aabb: torch.Tensor) -> Model:
         return VanillaNeRFModel(NeRFField(m.nerf, aabb), NeRFField(m.nerf, aabb), HierarchicalSampler(m.sampler.hierarchical))
     if m.field_type != "ngp":
         raise PPONeRFError(f"unknown field {m.field_type!r}: expected ngp or nerf")
-    field = NGPField(m.ngp, aabb)
+    unbounded = bool(m.unbounded)
+    field = NGPField(m.ngp, aabb, unbounded)
     if kind == "uniform":
         sampler = UniformSampler(m.sampler.uniform)
     elif kind == "occupancy":
-        sampler = OccupancyGridSampler(m.sampler.occupancy, aabb)
+        sampler = OccupancyGridSampler(m.sampler.occupancy, aabb, unbounded)
     elif kind == "ppo":
-        sampler = PPOSampler(m.sampler.ppo, aabb)
+        sampler = PPOSampler(m.sampler.ppo, aabb, unbounded)
     else:
         raise PPONeRFError(f"unknown sampler {kind!r}")
     return NGPModel(field, sampler)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import torch
 
@@ -15,12 +16,28 @@ class RayBundle:
     directions: torch.Tensor  # (R, 3) unit length
     near: torch.Tensor  # (R,) entry distance into the scene box (0 where the camera is inside it)
     far: torch.Tensor  # (R,) exit distance; far <= near where the ray misses the box
+    # Unbounded scenes (space.py) only: the segment through the inner box and the box's half-size;
+    # near and far are then the camera's near plane and the far plane.
+    t_in: Optional[torch.Tensor] = None  # (R,)
+    t_out: Optional[torch.Tensor] = None  # (R,)
+    scale: Optional[float] = None
 
     def __len__(self) -> int:
         return self.origins.shape[0]
 
+    @property
+    def unbounded(self) -> bool:
+        return self.t_in is not None
+
     def __getitem__(self, index) -> "RayBundle":
-        return RayBundle(self.origins[index], self.directions[index], self.near[index], self.far[index])
+        inner = (self.t_in[index], self.t_out[index]) if self.unbounded else (None, None)
+        return RayBundle(self.origins[index], self.directions[index], self.near[index], self.far[index],
+                         *inner, self.scale)
+
+    def to(self, device) -> "RayBundle":
+        inner = (self.t_in.to(device), self.t_out.to(device)) if self.unbounded else (None, None)
+        return RayBundle(self.origins.to(device), self.directions.to(device), self.near.to(device),
+                         self.far.to(device), *inner, self.scale)
 
     def midpoints(self, t_starts: torch.Tensor, t_ends: torch.Tensor) -> torch.Tensor:
         """World points at the middle of dense intervals: t_starts, t_ends (R, K) -> (R, K, 3)."""
@@ -74,7 +91,10 @@ def intersect_aabb(origins: torch.Tensor, directions: torch.Tensor, aabb: torch.
     return near, far
 
 
+
+
 def make_ray_bundle(origins: torch.Tensor, directions: torch.Tensor, aabb: torch.Tensor,
                     min_near: float = 0.0) -> RayBundle:
+    """Rays clipped to a bounded scene's box (``space.SceneSpace.ray_bundle`` for either kind of scene)."""
     near, far = intersect_aabb(origins, directions, aabb.to(origins), min_near)
     return RayBundle(origins, directions, near, far)

@@ -50,6 +50,7 @@ class ParsedSplit:
     h: list[float | None]
     distortion: np.ndarray | None  # (N, 4) k1 k2 p1 p2 or None
     aabb: np.ndarray  # (2, 3) float32
+    aabb_scale: float = 1.0  # instant-ngp's: the box is this many times the object's (1.5 half-size)
 
 
 def read_json(path: Path) -> dict:

@@ -36,6 +36,13 @@ class SceneDataset:
     aabb: torch.Tensor  # (2, 3) float32 scene box min / max
     path: str  # dataset folder
     split: str
+    aabb_scale: float = 1.0  # instant-ngp's aabb_scale (1 for Blender): above 1, the scene is unbounded
+
+    @property
+    def inner_aabb(self) -> torch.Tensor:
+        """The object's box (2, 3): the scene box shrunk by ``aabb_scale`` about its centre."""
+        centre = 0.5 * (self.aabb[0] + self.aabb[1])
+        return centre + (self.aabb - centre) / self.aabb_scale
 
     def rgb(self, background: torch.Tensor) -> torch.Tensor:
         """Images composited on ``background`` (3,): rgb * a + bg * (1 - a) -> (N, H, W, 3)."""
@@ -143,4 +150,5 @@ def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int =
         aabb=torch.from_numpy(parsed.aabb.astype(np.float32)),
         path=str(folder),
         split=split,
+        aabb_scale=parsed.aabb_scale,
     )

@@ -97,4 +97,5 @@ def parse_instant_ngp(folder: Path, split: str) -> ParsedSplit:
         **{k: pick(v) for k, v in rows.items()},
         distortion=to_float32(dists, "distortion k1 k2 p1 p2", json_path)[keep] if any_distortion else None,
         aabb=to_float32([[-half] * 3, [half] * 3], "the scene box (1.5 * aabb_scale)", json_path),
+        aabb_scale=1.0 if aabb_scale is None else float(aabb_scale),
     )

@@ -8,7 +8,8 @@ import torch
 
 from ppo_nerf.data.cameras import generate_rays
 from ppo_nerf.data.dataset import SceneDataset
-from ppo_nerf.rays import RayBundle, make_ray_bundle
+from ppo_nerf.rays import RayBundle
+from ppo_nerf.space import SceneSpace
 
 
 class PixelSampler:
@@ -24,11 +25,11 @@ class PixelSampler:
     def __len__(self) -> int:
         return self.rgba.shape[0]
 
-    def __call__(self, n_rays: int, aabb: torch.Tensor, generator: Optional[torch.Generator] = None
+    def __call__(self, n_rays: int, space: SceneSpace, generator: Optional[torch.Generator] = None
                  ) -> tuple[RayBundle, torch.Tensor]:
-        """``n_rays`` rays clipped to ``aabb`` and their pixels' straight-alpha RGBA (n_rays, 4)."""
+        """``n_rays`` rays of the scene ``space`` and their pixels' straight-alpha RGBA (n_rays, 4)."""
         idx = torch.randint(0, self.rgba.shape[0], (n_rays,), device=self.device, generator=generator)
         img = idx // (self.h * self.w)
         pix = idx % (self.h * self.w)
         o, d = generate_rays(self.cameras, img, pix % self.w, pix // self.w)
-        return make_ray_bundle(o, d, aabb), self.rgba[idx]
+        return space.ray_bundle(o, d), self.rgba[idx]

@@ -49,11 +49,24 @@ EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}
 """How `ppo-nerf train` exits after a signal (128 + the signal's number, as shells report it)."""
 
 
-def set_scene_resolution(cfg: RunConfig, data: SceneDataset) -> None:
+def scene_box(cfg: RunConfig, data: SceneDataset) -> torch.Tensor:
+    """Bounded or unbounded (``cfg.model.unbounded``, chosen from the data where it is None and saved
+    so), and the box (2, 3) the model is built over: the scene box, or an unbounded scene's inner box."""
+    m = cfg.model
+    if m.unbounded is None:
+        m.unbounded = m.field_type == "ngp" and data.aabb_scale > 1
+    if m.unbounded and m.field_type != "ngp":
+        raise TrainingError(f"{cfg.method}: an unbounded scene needs the hash-grid field (model.unbounded=false "
+                            "trains the original NeRF inside the scene box)")
+    return data.inner_aabb if m.unbounded else data.aabb
+
+
+def set_scene_resolution(cfg: RunConfig, data: SceneDataset, aabb: torch.Tensor) -> None:
     """The hash grid's N_max from the images and the cameras, where the config asks for it."""
     if cfg.model.field_type == "ngp" and cfg.model.auto_max_resolution:
         info = scene_info(data)
-        cfg.model.ngp.grid.max_resolution = max_resolution_from_scene(data.aabb, info["focal"], info["camera_distance"])
+        cfg.model.ngp.grid.max_resolution = max_resolution_from_scene(aabb, info["focal"], info["camera_distance"],
+                                                                      unbounded=bool(cfg.model.unbounded))
 
 
 def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
@@ -75,9 +88,10 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
     # ---- setup: data, model, optimiser, checks, logs
     train_data = load_dataset(cfg.data, "train", cfg.downscale)
     val_data = load_dataset(cfg.data, "val", cfg.downscale)
-    set_scene_resolution(cfg, train_data)
-    aabb = train_data.aabb.to(device)
-    model = build_model(cfg, train_data.aabb).to(device).train()
+    box = scene_box(cfg, train_data)
+    set_scene_resolution(cfg, train_data, box)
+    model = build_model(cfg, box).to(device).train()
+    space = model.space
     optimizer = make_optimizer(model, tc)
     progress = train_state.Progress(n_rays=tc.initial_rays)
     if resume:
@@ -99,11 +113,11 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
         write_scene_info(run_dir, train_data)
     pixels = PixelSampler(train_data, device)
     eval_bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
-    validator = Validator(val_data, device, eval_bg.cpu(), chunk=tc.render_chunk) if main else None
+    validator = Validator(val_data, space, device, eval_bg.cpu(), chunk=tc.render_chunk) if main else None
     log = RunLog(run_dir) if main else NullLog()
 
     def checkpoint() -> Path:
-        state = {**model_state(model, train_data.aabb), "train_state": train_state.capture(progress, optimizer, model)}
+        state = {**model_state(model, box), "train_state": train_state.capture(progress, optimizer, model)}
         return save_checkpoint(run_dir, state, progress.step, keep=tc.keep_checkpoints, keep_every=tc.keep_every)
 
     p = progress
@@ -136,7 +150,7 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
                 progress_frac = budget_progress(step, p.elapsed, tc)
                 set_lr(optimizer, lr_scale(step, progress_frac, tc))
 
-                rays, rgba = pixels(p.n_rays, aabb)
+                rays, rgba = pixels(p.n_rays, space)
                 bg = torch.rand(p.n_rays, 3, device=device) if tc.random_background else eval_bg.expand(p.n_rays, 3)
                 target = composite(rgba, bg)
                 if step_fn is not None:

@@ -9,18 +9,20 @@ from ppo_nerf.data.images import composite
 from ppo_nerf.engine.pixels import PixelSampler
 from ppo_nerf.eval.metrics import psnr_from_mse
 from ppo_nerf.models import Model
+from ppo_nerf.space import SceneSpace
 
 
 class Validator:
     """PSNR on a fixed random subset of validation pixels: cheap enough to run every few seconds
     even for the original NeRF, and the same pixels every time so the curve is comparable."""
 
-    def __init__(self, data: SceneDataset, device: torch.device, background: torch.Tensor, n_pixels: int = 4096,
-                 chunk: int = 4096):
+    def __init__(self, data: SceneDataset, space: SceneSpace, device: torch.device, background: torch.Tensor,
+                 n_pixels: int = 4096, chunk: int = 4096):
         g = torch.Generator().manual_seed(1234)
         sampler = PixelSampler(data, torch.device("cpu"))
-        rays, rgba = sampler(min(n_pixels, len(sampler)), data.aabb, generator=g)
-        self.rays = rays.__class__(*(t.to(device) for t in (rays.origins, rays.directions, rays.near, rays.far)))
+        cpu_space = SceneSpace(space.aabb.cpu(), space.unbounded)
+        rays, rgba = sampler(min(n_pixels, len(sampler)), cpu_space, generator=g)
+        self.rays = rays.to(device)
         self.target = composite(rgba, background).to(device)
         self.background = background.to(device)
         self.chunk = chunk

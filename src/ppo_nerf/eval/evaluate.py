@@ -53,11 +53,11 @@ def evaluate(run_dir: Path, output: Path, data: Optional[str] = None, split: str
 
     reset_peak(dev)
     per_image, seconds = [], []
-    aabb = model.field.aabb
+    space = model.space
     # One warm-up render so the first timing does not include one-off allocation and kernel selection.
-    render_view(model, dataset.cameras, 0, aabb, background, chunk=cfg.train.render_chunk)
+    render_view(model, dataset.cameras, 0, space, background, chunk=cfg.train.render_chunk)
     for i in range(n_views):
-        out, secs = timed_render_view(model, dataset.cameras, i, aabb, background, cfg.train.render_chunk, dev)
+        out, secs = timed_render_view(model, dataset.cameras, i, space, background, cfg.train.render_chunk, dev)
         seconds.append(secs)
         pred, gt = out["rgb"], targets[i]
         rec = {"name": dataset.names[i], "psnr": psnr(pred, gt), "ssim": ssim(pred, gt),

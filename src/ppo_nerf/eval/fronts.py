@@ -121,7 +121,7 @@ def compare_samplers(run_dir: Path, output: Path, data: Optional[str] = None, sp
     n_views = len(dataset) if max_views is None else min(max_views, len(dataset))
     background = torch.tensor(cfg.background, dtype=torch.float32)
     targets = dataset.rgb(background)
-    aabb = model.field.aabb
+    space = model.space
     output = Path(output)
     chunk = cfg.train.render_chunk
 
@@ -129,10 +129,10 @@ def compare_samplers(run_dir: Path, output: Path, data: Optional[str] = None, sp
     todo = list(variants(model.sampler, sweep))
     for k, (name, setting, sampler) in enumerate(todo, 1):
         m = NGPModel(model.field, sampler.to(dev)).eval()
-        render_view(m, dataset.cameras, 0, aabb, background, chunk=chunk)  # warm-up: allocation, kernel choice
+        render_view(m, dataset.cameras, 0, space, background, chunk=chunk)  # warm-up: allocation, kernel choice
         psnrs, ssims, spr, secs = [], [], [], []
         for i in range(n_views):
-            out, seconds = timed_render_view(m, dataset.cameras, i, aabb, background, chunk, dev)
+            out, seconds = timed_render_view(m, dataset.cameras, i, space, background, chunk, dev)
             secs.append(seconds)
             psnrs.append(psnr(out["rgb"], targets[i]))
             ssims.append(ssim(out["rgb"], targets[i]))

@@ -19,14 +19,14 @@ from ppo_nerf.eval.memory import synchronize
 from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import load_run, resolve_device
-from ppo_nerf.rays import make_ray_bundle
+from ppo_nerf.space import SceneSpace
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".webm", ".gif"}
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 
 
 @torch.no_grad()
-def render_view(model: Model, cameras: Cameras, index: int, aabb: torch.Tensor, background: torch.Tensor,
+def render_view(model: Model, cameras: Cameras, index: int, space: SceneSpace, background: torch.Tensor,
                 chunk: int = 4096) -> dict[str, torch.Tensor]:
     """One camera's image: rgb (H, W, 3), depth (H, W), opacity (H, W), samples_per_ray (H, W), all on CPU."""
     device = next(model.parameters()).device
@@ -35,7 +35,7 @@ def render_view(model: Model, cameras: Cameras, index: int, aabb: torch.Tensor, 
     bg = background.to(device)
     parts: dict[str, list] = {"rgb": [], "depth": [], "opacity": [], "samples_per_ray": []}
     for i in range(0, origins.shape[0], chunk):
-        rays = make_ray_bundle(origins[i:i + chunk], directions[i:i + chunk], aabb.to(device))
+        rays = space.ray_bundle(origins[i:i + chunk], directions[i:i + chunk])
         out = model.render_rays(rays, bg)
         for k in parts:
             parts[k].append(out[k].float().cpu())
@@ -45,13 +45,13 @@ def render_view(model: Model, cameras: Cameras, index: int, aabb: torch.Tensor, 
             "samples_per_ray": torch.cat(parts["samples_per_ray"]).view(h, w)}
 
 
-def timed_render_view(model: Model, cameras: Cameras, index: int, aabb: torch.Tensor, background: torch.Tensor,
+def timed_render_view(model: Model, cameras: Cameras, index: int, space: SceneSpace, background: torch.Tensor,
                       chunk: int, device: torch.device) -> tuple[dict[str, torch.Tensor], float]:
     """``render_view`` and its seconds, the device synchronised on both sides (what eval and the
     sampler comparison report as render time per image)."""
     synchronize(device)
     t = time.perf_counter()
-    out = render_view(model, cameras, index, aabb, background, chunk=chunk)
+    out = render_view(model, cameras, index, space, background, chunk=chunk)
     synchronize(device)
     return out, time.perf_counter() - t
 
@@ -94,13 +94,13 @@ def render(run_dir: Path, output: Path, device: str = "auto", c2w: Optional[str]
     if w <= 0 or h <= 0 or not (0 < fov < math.pi):
         raise PPONeRFError(f"bad camera: {w}x{h} pixels, fov_x {fov} rad")
     background = torch.tensor(cfg.background, dtype=torch.float32)
-    aabb = model.field.aabb
+    space = model.space
     output.parent.mkdir(parents=True, exist_ok=True)
 
     if suffix in IMAGE_SUFFIXES:
         cam_c2w = parse_c2w(c2w) if c2w else torch.tensor(info["first_c2w"], dtype=torch.float32)
         cams = single_camera(cam_c2w, w, h, fov)
-        out = render_view(model, cams, 0, aabb, background, chunk=cfg.train.render_chunk)
+        out = render_view(model, cams, 0, space, background, chunk=cfg.train.render_chunk)
         write_png(output, to_uint8(out["rgb"]))
         if not quiet:
             print(f"rendered {w}x{h} at {float(out['samples_per_ray'].float().mean()):.1f} samples/ray -> {output}")
@@ -117,7 +117,7 @@ def render(run_dir: Path, output: Path, device: str = "auto", c2w: Optional[str]
                                                           "macro_block_size": 1} if suffix != ".gif" else {}))
     try:
         for i in tqdm(range(n_frames), disable=quiet, desc="render"):
-            out = render_view(model, cams, i, aabb, background, chunk=cfg.train.render_chunk)
+            out = render_view(model, cams, i, space, background, chunk=cfg.train.render_chunk)
             writer.append_data(to_uint8(out["rgb"]))
     finally:
         writer.close()

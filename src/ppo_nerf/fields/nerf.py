@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from ppo_nerf.encodings.frequency import frequency_encode
+from ppo_nerf.space import SceneSpace
 
 
 @dataclass
@@ -50,6 +51,11 @@ class NeRFField(nn.Module):
         self.feature = nn.Linear(cfg.width, cfg.width)
         self.rgb_head = nn.Sequential(nn.Linear(cfg.width + dir_dim, cfg.width // 2), nn.ReLU(inplace=True),
                                       nn.Linear(cfg.width // 2, 3))
+
+    @property
+    def space(self) -> SceneSpace:
+        """The scene box (the original NeRF's field is bounded; an unbounded scene trains it in its box)."""
+        return SceneSpace(self.aabb)
 
     def _trunk(self, x: torch.Tensor) -> torch.Tensor:
         # Normalise the box to [-1, 1]^3 so the encoding's frequencies mean the same on any scene.

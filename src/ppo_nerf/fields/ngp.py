@@ -12,6 +12,7 @@ from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding
 from ppo_nerf.encodings.spherical_harmonics import sh_encode
 from ppo_nerf.fields.activations import trunc_exp
 from ppo_nerf.mlp import mlp
+from ppo_nerf.space import SceneSpace
 
 
 @dataclass
@@ -35,13 +36,19 @@ class NGPField(nn.Module):
     the scene box, a one-hidden-layer MLP to density (truncated exp) and 15 geometry features, and
     a two-hidden-layer MLP from those and the view direction's spherical harmonics to colour."""
 
-    def __init__(self, cfg: NGPFieldConfig, aabb: torch.Tensor):
+    def __init__(self, cfg: NGPFieldConfig, aabb: torch.Tensor, unbounded: bool = False):
         super().__init__()
         self.cfg = cfg
         self.register_buffer("aabb", aabb.clone().float())
+        self.unbounded = unbounded
         self.encoding = HashGridEncoding(cfg.grid)
         self.density_mlp = mlp(self.encoding.out_dim, cfg.hidden_dim, 1, 1 + cfg.geo_feat_dim)
         self.color_mlp = mlp(cfg.sh_degree ** 2 + cfg.geo_feat_dim, cfg.hidden_dim, 2, 3)
+
+    @property
+    def space(self) -> SceneSpace:
+        """The scene's box and whether the space around it is contracted (space.py)."""
+        return SceneSpace(self.aabb, self.unbounded)
 
     def grid_parameters(self):
         return list(self.encoding.parameters())
@@ -50,7 +57,7 @@ class NGPField(nn.Module):
         return list(self.density_mlp.parameters()) + list(self.color_mlp.parameters())
 
     def _geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        u = ((x - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)  # (N, 3) in [0,1]^3
+        u = self.space.to_unit(x)  # (N, 3) in [0,1]^3: the box, or all of space contracted
         h = self.density_mlp(self.encoding(u))  # (N, 1 + geo)
         sigma = trunc_exp(h[:, 0] + self.cfg.density_bias)
         return sigma, h[:, 1:]
@@ -75,8 +82,10 @@ class NGPField(nn.Module):
 
 
 def max_resolution_from_scene(aabb: torch.Tensor, focal: float, camera_distance: float,
-                              lo: int = 64, hi: int = 4096) -> int:
-    """N_max where the finest level's cell is half a pixel's footprint at the scene centre (Nyquist)."""
-    side = float((aabb[1] - aabb[0]).max())
+                              lo: int = 64, hi: int = 4096, unbounded: bool = False) -> int:
+    """N_max where the finest level's cell is half a pixel's footprint at the scene centre (Nyquist).
+
+    Contracted, the box fills the middle half of the grid's cube, so the grid must be twice as fine."""
+    side = float((aabb[1] - aabb[0]).max()) * (2.0 if unbounded else 1.0)
     footprint = camera_distance / max(focal, 1e-6)  # world units per pixel at the centre
     return int(min(max(2.0 * side / footprint, lo), hi))

@@ -1,6 +1,6 @@
 """Instant-NGP occupancy grid sampling (Mueller et al. 2022, Sec. 4; nerfacc's OccGridEstimator).
 
-A 128^3 grid over the scene box holds an EMA of each cell's opacity; uniform intervals whose
+A 128^3 grid over the scene box (over all of space contracted, in an unbounded scene) holds an EMA of each cell's opacity; uniform intervals whose
 midpoints fall in empty cells are skipped, and a ray stops once its transmittance drops
 below 1e-4 (early ray termination).
 """
@@ -16,6 +16,7 @@ from ppo_nerf import collectives
 from ppo_nerf.rays import RayBundle, RaySamples
 from ppo_nerf.samplers.base import DensityFn, Sampler, terminate_early
 from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+from ppo_nerf.space import SceneSpace
 
 
 @dataclass
@@ -50,25 +51,30 @@ class OccupancyGridSampler(Sampler):
     exploration rays.
     """
 
-    def __init__(self, cfg: OccupancyGridConfig, aabb: torch.Tensor):
+    def __init__(self, cfg: OccupancyGridConfig, aabb: torch.Tensor, unbounded: bool = False):
         super().__init__()
         self.cfg = cfg
         r = cfg.resolution
         self.register_buffer("aabb", aabb.clone().float())
+        self.unbounded = unbounded
         self.register_buffer("occs", torch.zeros(r ** 3))  # (r^3,) EMA of opacity per cell
         # Everything starts occupied so that the first steps see the whole box.
         self.register_buffer("binary", torch.ones(r ** 3, dtype=torch.bool))
 
     @property
+    def space(self) -> SceneSpace:
+        """What the grid covers: the scene box, or all of space contracted into the cube (space.py)."""
+        return SceneSpace(self.aabb, self.unbounded)
+
+    @property
     def step_size(self) -> float:
-        """Typical interval length: the box diagonal over the number of bins."""
+        """Typical interval length in the box: its diagonal over the number of bins."""
         return float((self.aabb[1] - self.aabb[0]).norm()) / self.cfg.n_bins
 
     def cell_index(self, x: torch.Tensor) -> torch.Tensor:
         """Flat cell index of world points (N, 3) -> (N,) long; points outside are clamped."""
         r = self.cfg.resolution
-        u = (x - self.aabb[0]) / (self.aabb[1] - self.aabb[0])
-        ijk = (u * r).long().clamp(0, r - 1)
+        ijk = (self.space.to_unit(x) * r).long().clamp(0, r - 1)
         return (ijk[:, 0] * r + ijk[:, 1]) * r + ijk[:, 2]
 
     def occupied(self, x: torch.Tensor) -> torch.Tensor:
@@ -94,7 +100,7 @@ class OccupancyGridSampler(Sampler):
         r = self.cfg.resolution
         ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], -1).float()
         u = (ijk + torch.rand_like(ijk)) / r
-        return self.aabb[0] + u * (self.aabb[1] - self.aabb[0])
+        return self.space.from_unit(u)
 
     @torch.no_grad()
     def refresh(self, density_fn: DensityFn, all_cells: bool) -> None:
@@ -118,7 +124,9 @@ class OccupancyGridSampler(Sampler):
         new = torch.empty(len(idx), device=dev)
         for i in range(0, len(idx), self.cfg.chunk):
             x = self._cell_centres_jittered(idx[i:i + self.cfg.chunk])
-            new[i:i + self.cfg.chunk] = 1.0 - torch.exp(-density_fn(x) * self.step_size)
+            # beyond an unbounded scene's box the intervals, like the cells, grow with the distance
+            step = self.step_size * self.space.stretch(x)
+            new[i:i + self.cfg.chunk] = 1.0 - torch.exp(-density_fn(x) * step)
         self.occs.mul_(self.cfg.ema_decay)
         self.occs.scatter_reduce_(0, idx, new, reduce="amax")
         collectives.all_reduce_(self.occs, "max")

@@ -3,7 +3,8 @@
 State: the ray's origin and direction through Fourier features (L=10 and L=4, Table 1); as a
 measured extension, also the occupancy grid's 192 bits along the ray, so the agent can learn what
 a grid cannot know (what lies behind the first surface). Action: 192 Bernoulli bits, sample or
-skip each uniform interval of the ray's segment inside the scene box; a skipped interval has no
+skip each uniform interval of the ray's segment inside the scene box (of the contracted layout, in an
+unbounded scene: space.py); a skipped interval has no
 density. Each ray is a one-step episode.
 
 Training (`sample` in train mode, then `update` after the field's optimiser step):
@@ -152,7 +153,7 @@ class PPOSampler(Sampler):
     grid it reads (module docstring: the training loop; docs/ppo.md: the study behind the defaults).
     """
 
-    def __init__(self, cfg: PPOSamplerConfig, aabb: torch.Tensor):
+    def __init__(self, cfg: PPOSamplerConfig, aabb: torch.Tensor, unbounded: bool = False):
         super().__init__()
         if cfg.reward not in REWARDS:
             raise ValueError(f"unknown reward {cfg.reward!r}: choose one of {', '.join(REWARDS)}")
@@ -165,7 +166,7 @@ class PPOSampler(Sampler):
         if cfg.occupancy_state not in ("none", "bits", "alpha"):
             raise ValueError(f"unknown occupancy_state {cfg.occupancy_state!r}: none, bits or alpha")
         self.uses_grid = cfg.occupancy_state != "none" or cfg.occupancy_gate or cfg.explore_sampler == "occupancy"
-        self.grid = OccupancyGridSampler(cfg.occupancy, aabb)
+        self.grid = OccupancyGridSampler(cfg.occupancy, aabb, unbounded)
         self.state_dim = 3 * (1 + 2 * cfg.pos_freqs) + 3 * (1 + 2 * cfg.dir_freqs) + (cfg.n_bins if cfg.occupancy_state != "none" else 0)
         # CleanRL's initialisation, a small actor head: the start is near the bias (init_rate everywhere).
         self.actor = mlp(self.state_dim, cfg.hidden_dim, cfg.hidden_layers, cfg.n_bins, out_gain=0.01)

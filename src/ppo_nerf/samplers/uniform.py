@@ -9,6 +9,7 @@ import torch
 
 from ppo_nerf.rays import RayBundle, RaySamples
 from ppo_nerf.samplers.base import DensityFn, Sampler
+from ppo_nerf.space import contracted_edges, contracted_span
 
 
 @dataclass
@@ -22,13 +23,20 @@ class UniformSamplerConfig:
 
 
 def uniform_bins(rays: RayBundle, n_bins: int, jitter: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """Dense bin edges of every ray: t_starts, t_ends (R, K), clamped to [near, far]."""
+    """Dense bin edges of every ray: t_starts, t_ends (R, K), clamped to [near, far].
+
+    Equal in distance on a bounded scene's rays; on an unbounded scene's, equal in the contracted
+    layout's measure (``space.contracted_edges``), so they grow with the distance from the box."""
     n = len(rays)
-    step = (rays.far - rays.near) / n_bins  # (R,)
     i = torch.arange(n_bins, device=rays.origins.device, dtype=rays.near.dtype)  # (K,)
     shift = torch.zeros_like(rays.near)
     if jitter:
         shift = torch.rand(n, device=rays.near.device, dtype=rays.near.dtype) - 0.5
+    if rays.unbounded:
+        k = torch.arange(n_bins + 1, device=rays.origins.device, dtype=rays.near.dtype)
+        edges = contracted_edges(rays, (k[None, :] + shift[:, None]) * (contracted_span(rays)[:, None] / n_bins))
+        return edges[:, :-1], edges[:, 1:]  # (R, K) each, contiguous
+    step = (rays.far - rays.near) / n_bins  # (R,)
     starts = rays.near[:, None] + (i[None, :] + shift[:, None]) * step[:, None]
     ends = starts + step[:, None]
     starts = torch.maximum(starts, rays.near[:, None])

@@ -25,6 +25,7 @@ from ppo_nerf.models import NGPModel
 from ppo_nerf.samplers.occupancy import OccupancyGridConfig, OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler, PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
+from ppo_nerf.space import FAR_PLANE
 
 from .export import FORMAT, FORMAT_VERSION
 from .quantize import SCHEME, dequantize
@@ -168,6 +169,17 @@ def _load_grid(grid: OccupancyGridSampler, occ: dict, tensors: dict) -> None:
         grid.occs.copy_(torch.from_numpy(bits.astype(np.float32)))
 
 
+def _unbounded(manifest: dict) -> bool:
+    """Whether the bundle's scene is unbounded (bundles before the key are bounded)."""
+    value = manifest["scene"].get("unbounded", False)
+    if not isinstance(value, bool):
+        raise BundleError(f"scene.unbounded must be true or false, got {value!r}")
+    if value and manifest["scene"].get("far_plane") != FAR_PLANE:
+        raise BundleError(f"scene.far_plane {manifest['scene'].get('far_plane')!r}: this version reads unbounded "
+                          f"bundles with far_plane {FAR_PLANE:g}")
+    return value
+
+
 def build_field(manifest: dict, tensors: dict) -> NGPField:
     f = manifest["field"]
     g = f["grid"]
@@ -179,7 +191,7 @@ def build_field(manifest: dict, tensors: dict) -> NGPField:
                               max_resolution=g["max_resolution"])
     cfg = NGPFieldConfig(grid=grid_cfg, hidden_dim=f["hidden_dim"], geo_feat_dim=f["geo_feat_dim"],
                          sh_degree=f["sh_degree"], density_bias=f["density_bias"])
-    field = NGPField(cfg, torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32))
+    field = NGPField(cfg, torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32), _unbounded(manifest))
     with torch.no_grad():
         _copy(field.encoding.params, _f32(tensors[g["table"]]), g["table"])
         _load_linear(field.density_mlp, f["density_mlp"], tensors)
@@ -199,7 +211,7 @@ def build_sampler(manifest: dict, tensors: dict, mode: str):
     occ_cfg = OccupancyGridConfig(resolution=occ["resolution"], n_bins=n_bins, early_termination=et)
     with torch.no_grad():
         if mode == "occupancy":
-            grid = OccupancyGridSampler(occ_cfg, aabb)
+            grid = OccupancyGridSampler(occ_cfg, aabb, _unbounded(manifest))
             _load_grid(grid, occ, tensors)
             return grid
         p = s["ppo"]
@@ -210,7 +222,7 @@ def build_sampler(manifest: dict, tensors: dict, mode: str):
                                occupancy_state=p["occupancy_state"], occupancy_gate=p["occupancy_gate"],
                                hidden_dim=p["hidden_dim"], hidden_layers=p["hidden_layers"], threshold=p["threshold"],
                                early_termination=et, occupancy=occ_cfg)
-        sampler = PPOSampler(cfg, aabb)
+        sampler = PPOSampler(cfg, aabb, _unbounded(manifest))
         _load_grid(sampler.grid, occ, tensors)
         _load_linear(sampler.actor, p["policy"], tensors)
     return sampler

@@ -34,6 +34,7 @@ from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run
 from ppo_nerf.samplers.occupancy import OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
+from ppo_nerf.space import FAR_PLANE
 
 from .quantize import DECODE, SCHEME, level_scales, quantize
 
@@ -198,6 +199,23 @@ def build_bundle_tensors(model: NGPModel, early_termination: float,
     return field_section, sampler_section, w
 
 
+def _scene_section(model: NGPModel, background) -> dict:
+    """The box the model covers (the inner box of an unbounded scene) and how rays and bins are laid out."""
+    space = model.space
+    section = {"aabb": [list(map(float, r)) for r in space.aabb.cpu()], "unbounded": bool(space.unbounded),
+               "near": 0.0, "background": [float(c) for c in background]}
+    if space.unbounded:
+        section.update(far_plane=FAR_PLANE, far="near + far_plane * half the box's largest side",
+                       ray_segment="near 0 to the far plane; the slab test against aabb gives the inner segment "
+                                   "(the closest approach where it misses)",
+                       contraction="mip-NeRF 360 in the max norm, the box as [-1, 1]^3, into [-2, 2]^3 -> grids' [0, 1]^3",
+                       bins="n_bins equal steps of s: 1 - 1/(1 + u) over the u half-sizes before and after the box, "
+                            "linear through it (ppo_nerf/space.py)")
+    else:
+        section.update(far="exit from the box", ray_segment="slab test against aabb, near clamped at 0")
+    return section
+
+
 def _camera_section(info: dict) -> dict:
     aabb = torch.tensor(info["aabb"])
     return {
@@ -275,9 +293,7 @@ def export_model(model: NGPModel, info: dict, background, output: Path, step: in
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "created_by": f"ppo-nerf {__version__}",
         "precision": precision, "source": {**source, "step": int(step)}, "live": bool(live),
-        "scene": {"aabb": [list(map(float, r)) for r in info["aabb"]], "near": 0.0,
-                  "far": "exit from the box", "ray_segment": "slab test against aabb, near clamped at 0",
-                  "background": [float(c) for c in background]},
+        "scene": _scene_section(model, background),
         "camera": _camera_section(info), "field": field_section, "sampler": sampler_section,
         "tensors": writer.tensors,
         "weights": {"file": "weights.bin", "bytes": len(blob), "sha256": digest},

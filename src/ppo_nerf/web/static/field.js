@@ -119,7 +119,7 @@ void encodeHash(vec3 x, out vec4 e[${ceil4(enc)}]) {
   body += `
 // sigma and colour at world point xw; sh = SH(direction) of the ray
 void field(vec3 xw, in float sh[${Math.max(shDim, 1)}], out float sigma, out vec3 rgb) {
-  vec3 u = clamp((xw - uAabbMin) / (uAabbMax - uAabbMin), 0.0, 1.0);
+  vec3 u = sceneUnit(xw);
   vec4 a0[${ceil4(enc)}];
   encodeHash(u, a0);
 ${dens.map((L, i) => `  vec4 d${i + 1}[${L.out4}]; layer${L.block}(${i === 0 ? "a0" : `d${i}`}, d${i + 1});`).join("\n")}

@@ -5,7 +5,7 @@
 // The policy (~300 KB) goes to uniform blocks as mat4 tiles, as the field's MLPs, where the GPU allows
 // 64 KiB blocks (desktop GPUs, SwiftShader), else its tiles sit in an RGBA32F texture.
 
-import { CAMERA, RAY_BINS, ceil4, glslFloat, gridCode, HEADER } from "./glsl.js";
+import { CAMERA, RAY_BINS, spaceCode, ceil4, glslFloat, gridCode, HEADER } from "./glsl.js";
 
 /** Layout of the policy texture: mat4 tiles of every layer (4 texels each), then the biases. */
 export function policyLayout(manifest) {
@@ -131,8 +131,9 @@ void main() {${RAY_BINS}
   uint allowed[${words}];
   for (int w = 0; w < ${words}; w++) allowed[w] = 0u;
   for (int i = 0; i < NBINS; i++) {
-    float t0 = max(nf.x + float(i) * step, nf.x);
-    float t1 = min(nf.x + float(i) * step + step, nf.y);
+    vec2 tt = binAt(bins, i);
+    float t0 = tt.x;
+    float t1 = tt.y;
     bool valid = t1 > t0;
     vec2 g = gridAt(o + d * (0.5 * (t0 + t1)));
     bool occ = valid && g.r > 0.5;
@@ -166,5 +167,5 @@ ${layers.map((L, li) => `  vec4 x${li + 1}[${L.out4}]; player${li}(x${li}, x${li
 
 /** Fragment shader of the policy pass (PPO mode only). */
 export function policyFS(manifest, policyWidth, ubo = null) {
-  return HEADER + CAMERA + gridCode(manifest.sampler.occupancy.resolution) + policyCode(manifest, policyWidth, ubo);
+  return HEADER + CAMERA + spaceCode(manifest) + gridCode(manifest.sampler.occupancy.resolution) + policyCode(manifest, policyWidth, ubo);
 }

@@ -7,7 +7,7 @@
 //            threshold (early termination); samples per pixel go to the colour target's alpha.
 
 import { fieldCode, shCode } from "./field.js";
-import { CAMERA, RAY_BINS, glslFloat, gridCode, HEADER } from "./glsl.js";
+import { CAMERA, RAY_BINS, spaceCode, glslFloat, gridCode, HEADER } from "./glsl.js";
 
 /** Fragment shader of the marching pass for one sampler mode: "uniform", "occupancy" or "ppo".
  *
@@ -30,8 +30,9 @@ export function marchFS(manifest, mode, hashWidth) {
     for (int i = 0; i < NBINS; i++) {
       uint bit = 1u << uint(i & 31);
       if ((words[i >> 5] & bit) == 0u) continue;
-      float t0 = max(nf.x + float(i) * step, nf.x);
-      float t1 = min(nf.x + float(i) * step + step, nf.y);
+      vec2 tt = binAt(bins, i);
+      float t0 = tt.x;
+      float t1 = tt.y;
       if (!(t1 > t0) ${s.ppo.occupancy_gate ? "|| gridAt(o + d * (0.5 * (t0 + t1))).r < 0.5" : ""}) words[i >> 5] &= ~bit;
     }
   }`;
@@ -39,8 +40,9 @@ export function marchFS(manifest, mode, hashWidth) {
     gather = `
   uint words[8] = uint[8](0u, 0u, 0u, 0u, 0u, 0u, 0u, 0u);
   for (int i = 0; i < NBINS; i++) {
-    float t0 = max(nf.x + float(i) * step, nf.x);
-    float t1 = min(nf.x + float(i) * step + step, nf.y);
+    vec2 tt = binAt(bins, i);
+    float t0 = tt.x;
+    float t1 = tt.y;
     if (t1 > t0 && gridAt(o + d * (0.5 * (t0 + t1))).r > 0.5) words[i >> 5] |= 1u << uint(i & 31);
   }`;
   }
@@ -54,7 +56,7 @@ export function marchFS(manifest, mode, hashWidth) {
     uint lsb = cur & (~cur + 1u);
     cur ^= lsb;
     int i = wi * 32 + int(round(log2(float(lsb))));`;
-  return HEADER + CAMERA + (mode !== "uniform" ? gridCode(s.occupancy.resolution) : "") +
+  return HEADER + CAMERA + spaceCode(manifest) + (mode !== "uniform" ? gridCode(s.occupancy.resolution) : "") +
     shCode(manifest.field.sh_degree) + fieldCode(manifest, hashWidth) + `
 uniform vec3 uBackground;
 ${mode === "ppo" ? maskCode(words) : ""}
@@ -68,8 +70,9 @@ void main() {${RAY_BINS}
   float opacity = 0.0;
   vec3 C = vec3(0.0);
   int n = 0;${loopHead}
-    float t0 = max(nf.x + float(i) * step, nf.x);
-    float t1 = min(nf.x + float(i) * step + step, nf.y);
+    vec2 tt = binAt(bins, i);
+    float t0 = tt.x;
+    float t1 = tt.y;
     if (!(t1 > t0)) continue;
 ${ert ? `    if (T < ${glslFloat(s.early_termination)}) break;` : ""}
     float sigma;
