@@ -5,8 +5,11 @@ The driver of the PPO study in docs/ppo.md:
     python benchmarks/ppo_variant.py ppo-nerf outputs/ppo-cost3 300 model.sampler.ppo.cost=3.0
 
 Arguments: preset, run folder, seconds of training, then any number of dotted.path=value
-overrides of the preset's RunConfig (the value takes the type of the default). The data folder is
-$PPO_NERF_DATA/lego, else ../shared/data/lego beside the project.
+overrides of the preset's RunConfig (the value takes the type of the default; True, False or None
+where the default is None). The data folder is $PPO_NERF_DATA/lego, else ../shared/data/lego beside
+the project; ``data=DIR downscale=1`` trains another scene, e.g. the bounded baseline of the room:
+
+    python benchmarks/ppo_variant.py ngp-occ outputs/room-bounded 300 data=ROOM downscale=1 model.unbounded=False
 """
 
 from __future__ import annotations
@@ -33,7 +36,11 @@ def apply_override(cfg, assignment: str) -> None:
     for name in path:
         obj = getattr(obj, name)
     old = getattr(obj, leaf)
-    setattr(obj, leaf, value == "True" if isinstance(old, bool) else type(old)(value))
+    if old is None or isinstance(old, bool):  # an Optional (None: chosen at training time) or a flag
+        parsed = {"True": True, "False": False, "None": None}.get(value, value)
+    else:
+        parsed = type(old)(value)
+    setattr(obj, leaf, parsed)
 
 
 def main() -> int:

@@ -128,3 +128,36 @@ def test_a_non_finite_minibatch_is_skipped_not_applied():
     stats = ppo_update(pol.actor, pol.critic, list(pol.parameters()), opt, batch, PPOConfig(epochs=2, minibatches=4))
     assert stats["ppo/nonfinite_minibatches"] == 8
     assert torch.equal(pol.logits, torch.zeros(k)) and bool(torch.isfinite(pol.v).all())
+
+
+def _one_update(returns: float, separate_clip: bool) -> torch.Tensor:
+    torch.manual_seed(0)
+    k = 8
+    pol = BitPolicy(k)
+    opt = torch.optim.SGD(pol.parameters(), lr=0.1)
+    states = torch.zeros(16, 1)
+    bits = torch.rand(16, k) < 0.5
+    old_lp = bernoulli_log_prob(pol.actor(states).detach(), bits)
+    adv = torch.where(bits, 1.0, -1.0)  # every taken bit good: the update raises p where sampled
+    batch = Rollout(states, bits, old_lp, torch.ones_like(bits), adv, torch.full((16,), returns), torch.zeros(16))
+    cfg = PPOConfig(epochs=1, minibatches=1, entropy_coef=0.0, target_kl=0.0, separate_clip=separate_clip,
+                    normalize_advantages=False, max_grad_norm=0.01)
+    ppo_update(pol.actor, pol.critic, list(pol.parameters()), opt, batch, cfg, critic_params=[pol.v])
+    return pol.logits.detach().clone()
+
+
+def test_separate_clip_keeps_a_large_value_loss_from_shrinking_the_policy_step():
+    calm = _one_update(0.0, separate_clip=True)
+    loud = _one_update(-1e4, separate_clip=True)  # raw returns of -1000 * MSE scale
+    assert torch.equal(calm, loud)
+    shared = _one_update(-1e4, separate_clip=False)
+    assert shared.abs().max() < 1e-3 * calm.abs().max()  # the critic's gradient took the whole clip
+
+
+def test_separate_clip_needs_the_critic():
+    with pytest.raises(ValueError, match="critic"):
+        pol = BitPolicy(4)
+        batch = Rollout(torch.zeros(2, 1), torch.ones(2, 4, dtype=torch.bool), torch.zeros(2, 4),
+                        torch.ones(2, 4, dtype=torch.bool), torch.ones(2, 4), torch.zeros(2), torch.zeros(2))
+        ppo_update(pol.actor, pol.critic, list(pol.parameters()), torch.optim.SGD(pol.parameters(), lr=0.1), batch,
+                   PPOConfig(separate_clip=True))

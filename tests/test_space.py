@@ -74,8 +74,8 @@ def test_intervals_inside_the_box_are_equal_and_grow_outside():
     starts, ends = uniform_bins(rays, 192, jitter=False)
     length = ends - starts
     mid = 0.5 * (starts + ends)
-    inside = (mid > 2.5 + 0.1) & (mid < 5.5 - 0.1)
-    assert inside.sum() > 80  # about half the intervals in the box: the camera is 4 half-sizes... 2.7 out
+    assert int(((mid > 2.5) & (mid < 5.5)).sum()) in (105, 106, 107)  # 2 of a span of 3.62: 106 of 192
+    inside = (mid > 2.5 + 0.1) & (mid < 5.5 - 0.1)  # not the two that straddle the box's faces
     assert torch.allclose(length[inside], length[inside].mean(), rtol=1e-3)
     after = mid > 5.5
     assert (length[after][1:] >= length[after][:-1] - 1e-6).all()

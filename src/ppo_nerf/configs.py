@@ -14,6 +14,7 @@ from typing import Any, Optional
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.fields.nerf import NeRFFieldConfig
 from ppo_nerf.fields.ngp import NGPFieldConfig
+from ppo_nerf.rl.ppo import PPOConfig
 from ppo_nerf.samplers.hierarchical import HierarchicalSamplerConfig
 from ppo_nerf.samplers.occupancy import OccupancyGridConfig
 from ppo_nerf.samplers.ppo import PPOSamplerConfig
@@ -153,10 +154,14 @@ def _ppo_nerf() -> RunConfig:
 
 
 def _ppo_nerf_paper() -> RunConfig:
-    """Every setting as the paper states it: state = Fourier(origin, L=10) + Fourier(direction, L=4),
-    Eq. 1 with alpha=1000, beta=10, advantage R - V(s); exploration rays use uniform samples."""
+    """What the paper states: state = Fourier(origin, L=10) + Fourier(direction, L=4), Eq. 1 with
+    alpha=1000, beta=10, advantage R - V(s), the field trained on the sampled action; plus what any
+    PPO needs (the ray-level advantages centred and normalised, the critic on standardised returns,
+    actor and critic clipped apart) and this project's loop (exploration rays on uniform samples,
+    per-bit clipping, every interval of 1024 rollout rays evaluated). docs/ppo.md lists each."""
     ppo = PPOSamplerConfig(occupancy_state="none", occupancy_gate=False, explore_sampler="uniform",
-                           reward="paper", advantage="ray", field_mask="sampled", threshold=0.5, update_every=1)
+                           reward="paper", advantage="ray", field_mask="sampled", threshold=0.5, update_every=1,
+                           ppo=PPOConfig(center_advantages=True, normalize_returns=True, separate_clip=True))
     return RunConfig(method="ppo-nerf-paper", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="ppo", ppo=ppo)))
 
 

@@ -18,7 +18,8 @@ out at equal steps of a closed-form stand-in for the distance travelled in contr
 linear inside the box, and ``1 - 1 / (1 + u)`` for the distance ``u`` (in half-sizes) before
 entering it or after leaving it, so the steps grow as the square of the distance, as the
 contraction shrinks space (instant-ngp's cone marching grows them linearly). A ray from a camera
-four half-sizes out spends about half its intervals inside the box. The WebGL viewer does the same
+at radius 4 (2.7 half-sizes of the box [-1.5, 1.5]^3) through the centre spends 106 of its 192
+intervals inside the box. The WebGL viewer does the same
 sums (web/static/glsl.js).
 """
 

@@ -45,6 +45,13 @@ class PPOConfig:
     bit's sign, so it is off by default)."""
     target_kl: float = 0.05
     """Stop the epochs early once the approximate KL per bit exceeds this (0 disables)."""
+    normalize_returns: bool = False
+    """Train the critic on the batch's returns standardised (zero mean, unit deviation), and take the
+    ray-level advantage R - V(s) in those units: raw returns of -1000 * MSE are large enough for the
+    value loss to swamp the policy's share of a shared gradient clip."""
+    separate_clip: bool = False
+    """Clip the actor's and the critic's gradient norms apart, each to ``max_grad_norm``, so the
+    critic's gradient cannot shrink the actor's step."""
 
 
 @dataclass
@@ -67,11 +74,21 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[torch.Tensor], torch.Tensor],
                params: list[nn.Parameter], optimizer: torch.optim.Optimizer, batch: Rollout, cfg: PPOConfig,
-               generator: Optional[torch.Generator] = None) -> dict[str, float]:
+               generator: Optional[torch.Generator] = None,
+               critic_params: Optional[list[nn.Parameter]] = None) -> dict[str, float]:
     """Several epochs of clipped-surrogate updates over minibatches of rays. Returns diagnostics.
 
-    ``generator`` draws the minibatches (default: torch's global generator); ranks that run the same
-    update on the same gathered batch pass generators seeded alike, so they take the same steps."""
+    ``params`` are every parameter the optimiser steps; with ``cfg.separate_clip``, ``critic_params``
+    (a subset of them) are clipped apart from the rest. ``generator`` draws the minibatches (default:
+    torch's global generator); ranks that run the same update on the same gathered batch pass
+    generators seeded alike, so they take the same steps."""
+    if cfg.separate_clip:
+        if not critic_params:
+            raise ValueError("separate_clip needs the critic's parameters")
+        ids = {id(p) for p in critic_params}
+        groups = [[p for p in params if id(p) not in ids], list(critic_params)]
+    else:
+        groups = [params]
     n = batch.states.shape[0]
     mb = max(1, n // cfg.minibatches)
     stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
@@ -107,7 +124,8 @@ def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[
                 nonfinite += 1  # a NaN reward or state: this minibatch would poison Adam's moments
                 continue
             loss.backward()
-            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            for group in groups:
+                nn.utils.clip_grad_norm_(group, cfg.max_grad_norm)
             optimizer.step()
             with torch.no_grad():
                 # k3 estimator of KL(old || new) per bit (Schulman's "approximating KL divergence").

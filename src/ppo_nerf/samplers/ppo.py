@@ -287,12 +287,14 @@ class PPOSampler(Sampler):
         reward, reward_flip = flip_rewards(alphas, rgbs, mask, bg, target[:m], self.reward_fn(), c.n_bins)
         with torch.no_grad():
             values = self.value(ro.states)
+        # the critic's target: the reward, or (normalize_returns) the reward standardised over the batch
+        returns = (reward - reward.mean()) / (reward.std() + 1e-8) if c.ppo.normalize_returns and m > 1 else reward
         if c.advantage == "counterfactual":
             adv = reward[:, None] - reward_flip  # (R, K): how much better the taken bit is than its flip
         else:
-            adv = (reward - values)[:, None].expand_as(alphas).contiguous()
+            adv = (returns - values)[:, None].expand_as(alphas).contiguous()
         batch = Rollout(states=ro.states, bits=ro.bits, old_log_prob=ro.log_prob, valid=ro.allowed,
-                        adv=adv, returns=reward, old_values=values)
+                        adv=adv, returns=returns, old_values=values)
         generator = None
         if collectives.active():
             # One policy over every rank: each rank scored its own rollout rays with its own field
@@ -304,11 +306,12 @@ class PPOSampler(Sampler):
             generator = torch.Generator(device=batch.states.device).manual_seed(step)
         params = list(self.actor.parameters()) + list(self.critic.parameters())
         with torch.enable_grad():
-            stats.update(ppo_update(self.logits, self.value, params, self.optimizer, batch, c.ppo, generator))
+            stats.update(ppo_update(self.logits, self.value, params, self.optimizer, batch, c.ppo, generator,
+                                    critic_params=list(self.critic.parameters())))
         # The same update on the same data gives the same weights; the broadcast keeps it so even where
         # a reduction's order differs between ranks.
         collectives.broadcast_(params)
-        stats["ppo/mean_reward"] = float(batch.returns.mean())
+        stats["ppo/mean_reward"] = float(reward.mean())
         stats["ppo/samples_per_ray"] = ro.policy_spr
         stats["ppo/greedy_samples_per_ray"] = ro.greedy_spr
         stats["ppo/decidable_per_ray"] = float(ro.allowed.float().sum(1).mean())

@@ -170,8 +170,10 @@ def build_bundle_tensors(model: NGPModel, early_termination: float,
     }
     sampler = model.sampler
     n_bins = getattr(sampler.cfg, "n_bins", 192)
-    sampler_section: dict = {"n_bins": n_bins, "bins": "uniform over the ray's segment inside the box, "
-                             "midpoint evaluation", "early_termination": early_termination}
+    bins = ("equal steps of the contracted layout (scene.bins)" if model.space.unbounded
+            else "uniform over the ray's segment inside the box")
+    sampler_section: dict = {"n_bins": n_bins, "bins": f"{bins}, midpoint evaluation",
+                             "early_termination": early_termination}
     if isinstance(sampler, PPOSampler):
         c = sampler.cfg
         sampler_section["kind"] = "ppo"
