@@ -88,8 +88,19 @@ def test_ppo_presets_train_a_few_steps(tiny_scene, tmp_path, name, small_config)
     assert summary["steps"] == 3
 
 
-def test_short_ppo_run_samples_less_than_uniform_above_psnr_floor(tiny_scene, tmp_path, small_config):
-    cfg = small_config("ppo-nerf", tiny_scene, 300, **{"train.log_every": 50})
+GATE_MARGIN_DB = 0.5
+"""How much PSNR the learned mask may lose against the gate alone on the same field (it skips intervals the
+grid calls occupied: some of them cost a little colour)."""
+
+
+def test_short_ppo_run_learns_a_mask_sparser_than_its_gate(tiny_scene, tmp_path, small_config):
+    """The agent learns: on its own field, its greedy mask keeps clearly fewer intervals than the gate alone
+    (the mask of an untrained policy), at most GATE_MARGIN_DB lower. A flipped advantage sign, a reward that
+    pays for samples or a policy that never moves fails here."""
+    from ppo_nerf.eval.fronts import SweepConfig, compare_samplers
+
+    # a dearer interval than the preset's 3/192: on this small scene the gate leaves little to skip
+    cfg = small_config("ppo-nerf", tiny_scene, 300, **{"train.log_every": 50, "model.sampler.ppo.cost": 10.0})
     train(cfg, tmp_path / "run", quiet=True)
     report = evaluate(tmp_path / "run", tmp_path / "eval.json", device="cpu", quiet=True, save_images=False)
     res = report["results"]
@@ -97,3 +108,13 @@ def test_short_ppo_run_samples_less_than_uniform_above_psnr_floor(tiny_scene, tm
     assert res["psnr"] > 18.0, res
     log = [json.loads(l) for l in (tmp_path / "run" / "train_log.jsonl").read_text().splitlines()]
     assert any("ppo/approx_kl" in r for r in log)
+    sweep = SweepConfig(early_terminations=(), rule_taus=(), rule_epsilons=(),
+                        policy_thresholds=(cfg.model.sampler.ppo.threshold,), ungated_thresholds=())
+    points = compare_samplers(tmp_path / "run", tmp_path / "fronts", device="cpu", sweep=sweep, plot=False,
+                              print_fn=lambda *a: None)["points"]
+    gate = next(p for p in points if p["sampler"] == "gate")
+    policy = next(p for p in points if p["sampler"] == "policy" and p["setting"]["early_termination"] == 0.0)
+    print(f"gate {gate['psnr']:.2f} dB at {gate['samples_per_ray']:.2f}; policy {policy['psnr']:.2f} dB at "
+          f"{policy['samples_per_ray']:.2f} samples/ray")
+    assert policy["samples_per_ray"] <= 0.8 * gate["samples_per_ray"], (policy, gate)
+    assert policy["psnr"] >= gate["psnr"] - GATE_MARGIN_DB, (policy, gate)

@@ -97,6 +97,43 @@ def test_browser_frame_matches_pytorch(request, precision, browser, mode, policy
 
 
 @pytest.fixture(scope="module")
+def skipping_bundle(tiny_ppo_run, tmp_path_factory):
+    """The tiny run with a policy that skips every even interval (output bias -20 there): its mask is not
+    the gate, so a policy pass that ignores its weights, or outputs a constant, renders other samples."""
+    from ppo_nerf.eval.scene_info import read_scene_info
+    from ppo_nerf.pipeline import load_run
+    from ppo_nerf.web.export import export_model
+
+    cfg, model, step, _ = load_run(tiny_ppo_run, torch.device("cpu"))
+    with torch.no_grad():
+        model.sampler.actor[-1].bias[0::2] = -20.0
+        model.sampler.actor[-1].bias[1::2] = 20.0
+    out = tmp_path_factory.mktemp("skipping") / "bundle"
+    export_model(model, read_scene_info(tiny_ppo_run), cfg.background, out, step, {"method": cfg.method})
+    return out
+
+
+@pytest.mark.parametrize("policy", ["uniform", "texture"])
+def test_browser_policy_that_skips_intervals(skipping_bundle, browser, policy):
+    m = read_manifest(skipping_bundle)
+    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
+    w, h = 40, 30
+    with BundleServer(skipping_bundle, port=0) as server:
+        page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, "ppo", policy=policy))
+        try:
+            state = page.wait_ready(TIMEOUT)
+            img = imageio.imread(io.BytesIO(page.snapshot_png()))
+        finally:
+            page.page.close()
+    ref, ref_spp = torch_render(skipping_bundle, "ppo", c2w, w, h, fov)
+    _, gate_spp = torch_render(skipping_bundle, "occupancy", c2w, w, h, fov)
+    assert 0 < ref_spp < 0.8 * gate_spp, (ref_spp, gate_spp)  # the mask is not the gate
+    value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref / 255.0)))
+    assert value >= MIN_PSNR, f"skipping policy ({policy}): browser vs PyTorch PSNR {value:.2f} dB"
+    assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
+
+
+@pytest.fixture(scope="module")
 def room_bundle(tiny_environment_run, tmp_path_factory):
     """The unbounded room run's q8 bundle: contraction, far plane and the contracted bins in GLSL. After 40
     steps every cell is still occupied; half of them (at random) are emptied first, so that a cell looked up
