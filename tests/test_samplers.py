@@ -127,3 +127,22 @@ def test_early_termination_among_some_rays_leaves_the_others_whole():
     assert torch.equal(some[among], everywhere[among])
     assert (some[~among] == 192).all()
     assert terminate_early(samples, r, _sphere, 0.0) is samples and terminate_early(samples, r, None, 1e-2) is samples
+
+
+def test_early_termination_evaluates_nothing_behind_an_opaque_surface():
+    """Front to back in slices: the densities behind a ray's termination are never asked for."""
+    from ppo_nerf.samplers.base import terminate_early
+    from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+
+    r = rays(32)
+    starts, ends = uniform_bins(r, 192, False)
+    samples = pack_dense(starts, ends, torch.ones_like(starts, dtype=torch.bool))
+    asked = []
+
+    def density(x):
+        asked.append(len(x))
+        return _sphere(x)
+
+    kept = terminate_early(samples, r, density, 1e-2)
+    assert sum(asked) < 0.75 * len(samples)  # the sphere's far side and the space behind it
+    assert sum(asked) >= len(kept)

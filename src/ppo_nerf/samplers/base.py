@@ -11,7 +11,7 @@ from typing import Callable, Optional
 import torch
 
 from ppo_nerf.rays import RayBundle, RaySamples
-from ppo_nerf.rendering import render_weights
+from ppo_nerf.rendering import accumulate, exclusive_segment_cumsum, ray_offsets
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # positions (N, 3) -> sigma (N,)
 
@@ -37,24 +37,45 @@ class Sampler(torch.nn.Module):
 
 
 def terminate_early(samples: RaySamples, rays: RayBundle, density_fn: Optional[DensityFn], threshold: float,
-                    among: Optional[torch.Tensor] = None) -> RaySamples:
+                    among: Optional[torch.Tensor] = None, first_slice: int = 8) -> RaySamples:
     """Early ray termination (Instant-NGP; nerfacc's ``render_visibility_from_density``): drop every
     sample whose transmittance in front of it is below ``threshold``, as it could add at most that
     much to the pixel.
+
+    The density is evaluated front to back in slices of each ray's samples (``first_slice`` of them,
+    then twice as many each round), and a ray whose transmittance has fallen below ``threshold`` is
+    not evaluated further: what lies behind an opaque surface (the far side of an object, the space
+    behind a wall) costs no density evaluation. The samples kept are those of one pass over them all.
 
     ``among`` (R,) bool limits it to some rays (the PPO sampler's exploration rays); the others keep
     all their samples. ``threshold <= 0`` or no ``density_fn`` keeps everything.
     """
     if threshold <= 0 or density_fn is None or len(samples) == 0:
         return samples
-    if among is None:
-        _, trans, _ = render_weights(samples, density_fn(samples.positions(rays)))
-        return samples.select(trans >= threshold)
-    sel = among[samples.ray_indices]  # (S,)
+    n = samples.n_rays
+    sel = torch.ones(len(samples), dtype=torch.bool, device=samples.ray_indices.device) if among is None \
+        else among[samples.ray_indices]  # (S,)
     if not sel.any():
         return samples
-    sub = samples.select(sel)
-    _, trans, _ = render_weights(sub, density_fn(sub.positions(rays)))
+    offsets, _ = ray_offsets(samples.ray_indices, n)
+    rank = torch.arange(len(samples), device=sel.device) - offsets[samples.ray_indices]  # (S,) place on its ray
+    depth = torch.zeros(n, dtype=torch.float64, device=sel.device)  # optical depth of each ray so far
+    alive = torch.ones(n, dtype=torch.bool, device=sel.device)
     keep = torch.ones(len(samples), dtype=torch.bool, device=sel.device)
-    keep[sel.nonzero(as_tuple=True)[0][trans < threshold]] = False
+    evaluated = ~sel
+    lo, width = 0, first_slice
+    while True:
+        part = sel & (rank >= lo) & (rank < lo + width) & alive[samples.ray_indices]
+        idx = part.nonzero(as_tuple=True)[0]
+        if len(idx) == 0:
+            break
+        sub = samples.select(part)
+        sigma_delta = (density_fn(sub.positions(rays)) * (sub.t_ends - sub.t_starts)).double()
+        before = depth[sub.ray_indices] + exclusive_segment_cumsum(sigma_delta, sub.ray_indices, n)
+        keep[idx[torch.exp(-before) < threshold]] = False
+        depth = depth + accumulate(sigma_delta, sub.ray_indices, n)
+        alive = torch.exp(-depth) >= threshold
+        evaluated[idx] = True
+        lo, width = lo + width, 2 * width
+    keep &= evaluated  # the rest lies behind a ray's termination
     return samples.select(keep)
