@@ -3,9 +3,9 @@
 State: the ray's origin and direction through Fourier features (L=10 and L=4, Table 1); as a
 measured extension, also the occupancy grid's 192 bits along the ray, so the agent can learn what
 a grid cannot know (what lies behind the first surface). Action: 192 Bernoulli bits, sample or
-skip each uniform interval of the ray's segment inside the scene box (of the contracted layout, in an
-unbounded scene: space.py); a skipped interval has no
-density. Each ray is a one-step episode.
+skip each uniform interval of the ray's segment inside the scene box (the contracted layout's
+intervals in an unbounded scene, space.py); a skipped interval has no density. Each ray is a
+one-step episode.
 
 Training (`sample` in train mode, then `update` after the field's optimiser step):
 1. every ray draws a stochastic mask from the policy; a scheduled fraction of rays ("exploration
