@@ -68,69 +68,84 @@ def torch_render(bundle, mode, c2w, w, h, fov):
     return (out["rgb"].numpy() * 255 + 0.5).astype(np.uint8), float(out["samples_per_ray"].float().mean())
 
 
+FRAME = (40, 30)
+"""Width and height of the compared frames: not square, so a swapped axis would show."""
+
+
+def browser_frame(browser, url: str, bundle, mode: str, **extra) -> tuple[dict, np.ndarray]:
+    """The viewer's exact first frame of ``bundle`` (served at ``url``) from its default camera: its state and
+    RGBA pixels."""
+    m = read_manifest(bundle)
+    page = open_viewer(browser, url + "index.html" + camera_hash(m["camera"]["c2w"], *FRAME, m["camera"]["fov_x"],
+                                                                 mode, **extra))
+    try:
+        state = page.wait_ready(TIMEOUT)
+        img = imageio.imread(io.BytesIO(page.snapshot_png()))
+        state["policyWeights"] = page.page.evaluate("() => ppoNerf.policyWeights") if mode == "ppo" else None
+    finally:
+        page.page.close()
+    return state, img
+
+
+def pytorch_frame(bundle, mode: str) -> tuple[np.ndarray, float]:
+    m = read_manifest(bundle)
+    return torch_render(bundle, mode, m["camera"]["c2w"], *FRAME, m["camera"]["fov_x"])
+
+
+def assert_like_pytorch(label: str, state: dict, img: np.ndarray, ref: np.ndarray, ref_spp: float) -> None:
+    value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref / 255.0)))
+    print(f"{label}: browser vs PyTorch {value:.2f} dB, samples/px {state['samplesPerPixel']:.3f} vs {ref_spp:.3f}")
+    assert value >= MIN_PSNR, f"{label}: browser vs PyTorch PSNR {value:.2f} dB"
+    assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
+    assert ref_spp > 0
+
+
+def export_altered(run, folder, alter) -> object:
+    """``run``'s model, changed in place by ``alter(model)``, exported (q8) to ``folder``."""
+    from ppo_nerf.eval.scene_info import read_scene_info
+    from ppo_nerf.pipeline import load_run
+    from ppo_nerf.web.export import export_model
+
+    cfg, model, step, _ = load_run(run, torch.device("cpu"))
+    with torch.no_grad():
+        alter(model)
+    export_model(model, read_scene_info(run), cfg.background, folder, step, {"method": cfg.method})
+    return folder
+
+
 @pytest.mark.parametrize("precision, mode, policy", [
     ("q8", "ppo", "uniform"), ("q8", "ppo", "texture"), ("q8", "occupancy", "auto"), ("q8", "uniform", "auto"),
     ("f16", "ppo", "uniform"), ("f16", "uniform", "auto")])
 def test_browser_frame_matches_pytorch(request, precision, browser, mode, policy, tmp_path):
     suffix = "_f16" if precision == "f16" else ""
     bundle, server = request.getfixturevalue(f"bundle{suffix}"), request.getfixturevalue(f"server{suffix}")
-    m = read_manifest(bundle)
-    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
-    w, h = 40, 30  # not square: a swapped axis would show
-    page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, mode, policy=policy))
-    try:
-        state = page.wait_ready(TIMEOUT)
-        img = imageio.imread(io.BytesIO(page.snapshot_png()))
-        if mode == "ppo":
-            assert page.page.evaluate("() => ppoNerf.policyWeights") == policy
-    finally:
-        page.page.close()
-    assert state["sampler"] == mode and (state["width"], state["height"]) == (w, h)
-    assert img.shape[:2] == (h, w)
-    ref, ref_spp = torch_render(bundle, mode, c2w, w, h, fov)
-    value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref / 255.0)))
-    print(f"{precision} {mode} {policy}: browser vs PyTorch {value:.2f} dB, samples/px {state['samplesPerPixel']:.3f} "
-          f"vs {ref_spp:.3f}")
-    assert value >= MIN_PSNR, f"{precision} {mode}: browser vs PyTorch PSNR {value:.2f} dB"
-    assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
-    assert ref_spp > 0
+    state, img = browser_frame(browser, server.url, bundle, mode, policy=policy)
+    if mode == "ppo":
+        assert state["policyWeights"] == policy
+    assert state["sampler"] == mode and (state["width"], state["height"]) == FRAME
+    assert img.shape[:2] == FRAME[::-1]
+    assert_like_pytorch(f"{precision} {mode} {policy}", state, img, *pytorch_frame(bundle, mode))
 
 
 @pytest.fixture(scope="module")
 def skipping_bundle(tiny_ppo_run, tmp_path_factory):
     """The tiny run with a policy that skips every even interval (output bias -20 there): its mask is not
     the gate, so a policy pass that ignores its weights, or outputs a constant, renders other samples."""
-    from ppo_nerf.eval.scene_info import read_scene_info
-    from ppo_nerf.pipeline import load_run
-    from ppo_nerf.web.export import export_model
-
-    cfg, model, step, _ = load_run(tiny_ppo_run, torch.device("cpu"))
-    with torch.no_grad():
+    def skip_even(model):
         model.sampler.actor[-1].bias[0::2] = -20.0
         model.sampler.actor[-1].bias[1::2] = 20.0
-    out = tmp_path_factory.mktemp("skipping") / "bundle"
-    export_model(model, read_scene_info(tiny_ppo_run), cfg.background, out, step, {"method": cfg.method})
-    return out
+
+    return export_altered(tiny_ppo_run, tmp_path_factory.mktemp("skipping") / "bundle", skip_even)
 
 
 @pytest.mark.parametrize("policy", ["uniform", "texture"])
 def test_browser_policy_that_skips_intervals(skipping_bundle, browser, policy):
-    m = read_manifest(skipping_bundle)
-    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
-    w, h = 40, 30
     with BundleServer(skipping_bundle, port=0) as server:
-        page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, "ppo", policy=policy))
-        try:
-            state = page.wait_ready(TIMEOUT)
-            img = imageio.imread(io.BytesIO(page.snapshot_png()))
-        finally:
-            page.page.close()
-    ref, ref_spp = torch_render(skipping_bundle, "ppo", c2w, w, h, fov)
-    _, gate_spp = torch_render(skipping_bundle, "occupancy", c2w, w, h, fov)
+        state, img = browser_frame(browser, server.url, skipping_bundle, "ppo", policy=policy)
+    ref, ref_spp = pytorch_frame(skipping_bundle, "ppo")
+    _, gate_spp = pytorch_frame(skipping_bundle, "occupancy")
     assert 0 < ref_spp < 0.8 * gate_spp, (ref_spp, gate_spp)  # the mask is not the gate
-    value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref / 255.0)))
-    assert value >= MIN_PSNR, f"skipping policy ({policy}): browser vs PyTorch PSNR {value:.2f} dB"
-    assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
+    assert_like_pytorch(f"skipping policy ({policy})", state, img, ref, ref_spp)
 
 
 @pytest.fixture(scope="module")
@@ -138,37 +153,19 @@ def room_bundle(tiny_environment_run, tmp_path_factory):
     """The unbounded room run's q8 bundle: contraction, far plane and the contracted bins in GLSL. After 40
     steps every cell is still occupied; half of them (at random) are emptied first, so that a cell looked up
     anywhere but where PyTorch looks changes the samples."""
-    from ppo_nerf.eval.scene_info import read_scene_info
-    from ppo_nerf.pipeline import load_run
-    from ppo_nerf.web.export import export_model
+    def empty_half(model):
+        grid = model.sampler.grid
+        grid.binary.copy_(torch.rand(grid.binary.shape, generator=torch.Generator().manual_seed(0)) < 0.5)
 
-    cfg, model, step, _ = load_run(tiny_environment_run, torch.device("cpu"))
-    grid = model.sampler.grid
-    grid.binary.copy_(torch.rand(grid.binary.shape, generator=torch.Generator().manual_seed(0)) < 0.5)
-    out = tmp_path_factory.mktemp("room_bundle") / "bundle"
-    export_model(model, read_scene_info(tiny_environment_run), cfg.background, out, step, {"method": cfg.method})
-    return out
+    return export_altered(tiny_environment_run, tmp_path_factory.mktemp("room_bundle") / "bundle", empty_half)
 
 
 @pytest.mark.parametrize("mode", ["ppo", "occupancy", "uniform"])
 def test_browser_renders_the_unbounded_room_like_pytorch(room_bundle, browser, mode):
-    m = read_manifest(room_bundle)
-    assert m["scene"]["unbounded"] is True
-    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
-    w, h = 40, 30
+    assert read_manifest(room_bundle)["scene"]["unbounded"] is True
     with BundleServer(room_bundle, port=0) as server:
-        page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, mode))
-        try:
-            state = page.wait_ready(TIMEOUT)
-            img = imageio.imread(io.BytesIO(page.snapshot_png()))
-        finally:
-            page.page.close()
-    ref, ref_spp = torch_render(room_bundle, mode, c2w, w, h, fov)
-    value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref / 255.0)))
-    print(f"room {mode}: browser vs PyTorch {value:.2f} dB, samples/px {state['samplesPerPixel']:.3f} vs {ref_spp:.3f}")
-    assert value >= MIN_PSNR, f"room {mode}: browser vs PyTorch PSNR {value:.2f} dB"
-    assert abs(state["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (state["samplesPerPixel"], ref_spp)
-    assert ref_spp > 0
+        state, img = browser_frame(browser, server.url, room_bundle, mode)
+    assert_like_pytorch(f"room {mode}", state, img, *pytorch_frame(room_bundle, mode))
 
 
 def test_loader_decodes_like_pytorch(bundle, server, browser):
