@@ -102,7 +102,7 @@ def variants(f16_bundle: Path, table: np.ndarray, layout, evaluate) -> list:
                     "zero_fraction": float((q == 0).mean()), "psnr": r["psnr"], "samples_per_ray": r["samples_per_ray"]})
         print(f"  {out[-1]['variant']}: {size / MIB:.2f} MiB gzipped, {r['psnr']:.3f} dB", flush=True)
     for part, seqs in (("field MLPs", lambda m: [m.field.density_mlp, m.field.color_mlp]),
-                       ("policy", lambda m: [m.sampler.actor])):
+                       ("policy", lambda m: [m.agent.actor])):
         _, model = load_bundle(f16_bundle)
         saved = q8_linears(seqs(model))
         r = evaluate(model)

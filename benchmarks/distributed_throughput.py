@@ -130,15 +130,13 @@ def touched_rows(args) -> dict:
     from ppo_nerf.data.dataset import load_dataset
     from ppo_nerf.data.images import composite
     from ppo_nerf.engine.pixels import PixelSampler
-    from ppo_nerf.engine.trainer import scene_box, set_scene_resolution
-    from ppo_nerf.pipeline import build_model, load_run
+    from ppo_nerf.pipeline import build_model, fit_to_scene, load_run
 
     data = load_dataset(args.data, "train", args.downscale)
     models = {}
     cfg = preset(args.preset)
     cfg.data, cfg.downscale = str(args.data), args.downscale
-    box = scene_box(cfg, data)
-    set_scene_resolution(cfg, data, box)
+    cfg, box = fit_to_scene(cfg, data)
     torch.manual_seed(0)
     models["fresh"] = (build_model(cfg, box), cfg)
     if args.run:
@@ -151,12 +149,12 @@ def touched_rows(args) -> dict:
         # As many rays as the batch-size controller would draw for this field: the preset's samples per step.
         with torch.no_grad():
             probe, _ = pixels(4096, model.space)
-            spr = max(float(model.render_rays(probe, torch.ones(4096, 3))["samples_per_ray"].float().mean()), 1.0)
+            spr = max(float(model.training_forward(probe, torch.ones(4096, 3), 0.0)["samples_per_ray"].float().mean()), 1.0)
         n_rays = int(min(max(c.train.target_samples_per_step / spr, c.train.min_rays), c.train.max_rays))
         torch.manual_seed(1)
         rays, rgba = pixels(n_rays, model.space)
         bg = torch.rand(n_rays, 3)
-        out_ = model.render_rays(rays, bg)
+        out_ = model.training_forward(rays, bg, 0.0)
         loss = model.training_loss(out_, composite(rgba, bg))
         model.zero_grad(set_to_none=True)
         loss.backward()

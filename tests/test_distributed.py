@@ -52,7 +52,7 @@ def test_two_ranks_train_one_model_and_rank0_writes(tiny_scene, tmp_path):
                                 "overrides": OVERRIDES})
     # field, occupancy grid, actor and critic: one model
     assert_same_model(ranks[0]["state"], ranks[1]["state"])
-    assert any(k.startswith("sampler.actor") for k in ranks[0]["state"])
+    assert any(k.startswith("agent.actor") for k in ranks[0]["state"])
 
     assert ranks[1]["writes"] == [], "rank 1 wrote into the run folder"
     assert ranks[0]["writes"], "rank 0 wrote nothing"

@@ -11,10 +11,15 @@ from ppo_nerf.eval.evaluate import evaluate
 from ppo_nerf.fields.ngp import NGPField, NGPFieldConfig
 from ppo_nerf.models import NGPModel
 from ppo_nerf.rays import make_ray_bundle
-from ppo_nerf.samplers.ppo import PPORollout, PPOSampler, PPOSamplerConfig, RayBins
+from ppo_nerf.samplers.occupancy import OccupancyGrid
+from ppo_nerf.samplers.ppo import PPOSampler, RayBins
+from ppo_nerf.samplers.ppo_agent import PPOAgent, PPORollout
+from ppo_nerf.samplers.ppo_config import PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
+from ppo_nerf.space import SceneSpace
 
 AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
+SPACE = SceneSpace(AABB)
 
 
 def toy_rays(n=64):
@@ -27,23 +32,30 @@ def toy_rays(n=64):
 
 def field():
     torch.manual_seed(0)
-    f = NGPField(NGPFieldConfig(grid=HashGridConfig(log2_hashmap_size=12, max_resolution=64), density_bias=2.0), AABB)
+    f = NGPField(NGPFieldConfig(grid=HashGridConfig(log2_hashmap_size=12, max_resolution=64), density_bias=2.0), SPACE)
     with torch.no_grad():
         f.encoding.params.uniform_(-1, 1)  # a non-trivial scene
     return f
 
 
-def ppo_sampler(rate):
-    cfg = PPOSamplerConfig(occupancy_gate=False, occupancy_state="none", init_rate=rate)
-    return PPOSampler(cfg, AABB)
+def ppo_model(f, cfg):
+    """An NGPModel of ``f`` with the PPO sampler of ``cfg`` (and the grid it reads)."""
+    grid = OccupancyGrid(cfg.occupancy, SPACE) if cfg.uses_grid else None
+    agent = PPOAgent(cfg, SPACE)
+    return NGPModel(SPACE, f, PPOSampler(cfg, agent, grid), grid=grid, agent=agent)
+
+
+def ppo_sampler_model(f, rate):
+    return ppo_model(f, PPOSamplerConfig(occupancy_gate=False, occupancy_state="none", explore_sampler="uniform",
+                                         init_rate=rate))
 
 
 def test_all_ones_mask_equals_unmasked_rendering():
     f = field()
     rays = toy_rays()
     bg = torch.tensor([0.2, 0.3, 0.4])
-    ref = NGPModel(f, UniformSampler(UniformSamplerConfig())).eval().render_rays(rays, bg)
-    out = NGPModel(f, ppo_sampler(1 - 1e-6)).eval().render_rays(rays, bg)
+    ref = NGPModel(SPACE, f, UniformSampler(UniformSamplerConfig())).eval().render_rays(rays, bg)
+    out = ppo_sampler_model(f, 1 - 1e-6).eval().render_rays(rays, bg)
     assert torch.allclose(out["rgb"], ref["rgb"], atol=1e-6)
     assert torch.equal(out["samples_per_ray"], ref["samples_per_ray"])
     assert ref["opacity"].mean() > 0.1  # the toy field is not empty
@@ -52,32 +64,33 @@ def test_all_ones_mask_equals_unmasked_rendering():
 def test_all_zero_mask_gives_background():
     rays = toy_rays()
     bg = torch.tensor([0.2, 0.3, 0.4])
-    out = NGPModel(field(), ppo_sampler(1e-6)).eval().render_rays(rays, bg)
+    out = ppo_sampler_model(field(), 1e-6).eval().render_rays(rays, bg)
     assert torch.allclose(out["rgb"], bg.expand(len(rays), 3))
     assert int(out["samples_per_ray"].sum()) == 0
 
 
 def test_training_mode_samples_and_updates():
-    f = field()
-    sampler = PPOSampler(PPOSamplerConfig(rollout_rays=32, explore_start=0.5), AABB)
-    model = NGPModel(f, sampler).train()
+    model = ppo_model(field(), PPOSamplerConfig(rollout_rays=32, explore_start=0.5)).train()
+    sampler, agent = model.sampler, model.agent
     rays = toy_rays()
     bg = torch.rand(len(rays), 3)
-    out = model.render_rays(rays, bg)
+    out = model.training_forward(rays, bg, progress=0.5)
     assert out["samples_per_ray"].sum() > 0
-    ro = sampler._rollout
+    ro = out["rollout"]
     assert isinstance(ro, PPORollout) and len(ro.rays) == 32
     assert ro.bits.shape == ro.allowed.shape == ro.log_prob.shape == ro.starts.shape == (32, 192)
-    assert ro.states.shape == (32, sampler.state_dim)
+    assert ro.states.shape == (32, agent.state_dim)
+    assert not any(isinstance(v, PPORollout) for part in (sampler, agent) for v in vars(part).values())
     bins = sampler.bins(rays, jitter=False)
     assert isinstance(bins, RayBins) and bins.occupied.shape == bins.grid_alpha.shape == (len(rays), 192)
-    before = [p.clone() for p in sampler.actor.parameters()]
-    stats = model.update(2, rays=rays, out=out, target=torch.rand(len(rays), 3), background=bg, progress=0.5)
+    before = [p.clone() for p in agent.actor.parameters()]
+    stats = agent.update(ro, model.field, torch.rand(len(rays), 3), bg, step=2)
     for key in ("ppo/policy_loss", "ppo/value_loss", "ppo/entropy", "ppo/approx_kl", "ppo/clipfrac",
                 "ppo/explained_variance", "ppo/mean_reward", "ppo/samples_per_ray"):
         assert key in stats, key
-    assert any(not torch.equal(a, b) for a, b in zip(before, sampler.actor.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.actor.parameters()))
     assert stats["ppo/explore_fraction"] == pytest.approx(0.25)
+    assert agent.update(ro, model.field, torch.rand(len(rays), 3), bg, step=3) == {}  # update_every 2
 
 
 @pytest.mark.parametrize("name", ["ppo-nerf", "ppo-nerf-paper"])

@@ -138,7 +138,7 @@ def test_downscaled_and_subset():
 
 def test_midpoints_are_the_packed_sample_positions():
     from ppo_nerf.rays import make_ray_bundle, points_along
-    from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+    from ppo_nerf.samplers.bins import pack_dense, uniform_bins
 
     g = torch.Generator().manual_seed(0)
     o = torch.randn(8, 3, generator=g) * 3

@@ -67,7 +67,7 @@ def test_checkpoint_holds_the_training_state_and_its_sidecar(tiny_scene, tmp_pat
     path = list_checkpoints(tmp_path / "run")[-1]
     state = torch.load(path, weights_only=True)  # the weights_only contract holds with optimizer state
     ts = state["train_state"]
-    assert ts["progress"]["step"] == 4 and "state" in ts["optimizer"] and "optimizer" in ts["sampler"]
+    assert ts["progress"]["step"] == 4 and "state" in ts["optimizer"] and "optimizer" in ts["agent"]
     assert {"torch", "python", "numpy"} <= set(ts["rng"])
     side = json.loads(sidecar_path(path).read_text())
     assert side["step"] == 4 and side["bytes"] == path.stat().st_size and len(side["sha256"]) == 64

@@ -5,7 +5,8 @@ import torch
 from torch import nn
 
 from ppo_nerf.rl.bernoulli import bernoulli_entropy, bernoulli_log_prob, bernoulli_sample
-from ppo_nerf.rl.counterfactual import composite_dense, flip_rewards, flip_rewards_reference
+from ppo_nerf.rendering import composite_dense
+from ppo_nerf.rl.counterfactual import flip_rewards, flip_rewards_reference
 from ppo_nerf.rl.ppo import PPOConfig, Rollout, ppo_update
 from ppo_nerf.rl.rewards import additive_reward, paper_reward
 
@@ -62,7 +63,7 @@ def test_composite_dense_all_ones_and_all_zero_mask():
     alphas = torch.rand(3, 10)
     rgbs = torch.rand(3, 10, 3)
     bg = torch.tensor([0.3, 0.6, 0.9]).expand(3, 3)
-    assert torch.allclose(composite_dense(alphas, rgbs, torch.zeros(3, 10), bg), bg)
+    assert torch.allclose(composite_dense(alphas * torch.zeros(3, 10), rgbs, bg), bg)
 
 
 class BitPolicy(nn.Module):

@@ -2,10 +2,15 @@ import torch
 
 from ppo_nerf.rays import make_ray_bundle
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler, HierarchicalSamplerConfig, sample_pdf
-from ppo_nerf.samplers.occupancy import OccupancyGridConfig, OccupancyGridSampler
+from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridConfig, OccupancyGridSampler
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
+from ppo_nerf.space import SceneSpace
 
 AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
+
+
+def grid_sampler(cfg: OccupancyGridConfig) -> OccupancyGridSampler:
+    return OccupancyGridSampler(cfg, OccupancyGrid(cfg, SceneSpace(AABB)))
 
 
 def rays(n=64, seed=0):
@@ -39,12 +44,13 @@ def test_uniform_sampler_training_jitter_stays_in_segment():
 
 
 def test_occupancy_grid_skips_an_empty_scene_entirely():
-    grid = OccupancyGridSampler(OccupancyGridConfig(resolution=32, warmup_steps=0), AABB)
+    sampler = grid_sampler(OccupancyGridConfig(resolution=32, warmup_steps=0))
+    grid = sampler.grid
     empty = lambda x: torch.zeros(x.shape[0])  # noqa: E731
     for step in range(0, 16 * 10, 16):
-        grid.update(step, density_fn=empty)
+        grid.update(step, empty)
     assert not grid.binary.any()
-    s = grid.eval().sample(rays(), density_fn=empty)
+    s = sampler.eval().sample(rays(), density_fn=empty)
     assert len(s) == 0
 
 
@@ -52,14 +58,15 @@ def test_occupancy_grid_keeps_a_sphere_and_terminates_early():
     def sphere(x):
         return torch.where(x.norm(dim=-1) < 0.7, torch.full_like(x[:, 0], 500.0), torch.zeros_like(x[:, 0]))
 
-    grid = OccupancyGridSampler(OccupancyGridConfig(resolution=32), AABB)
+    sampler = grid_sampler(OccupancyGridConfig(resolution=32))
+    grid = sampler.grid
     for step in range(0, 64, 16):
-        grid.update(step, density_fn=sphere)
+        grid.update(step, sphere)
     occ = grid.binary.view(32, 32, 32)
     assert occ[16, 16, 16] and not occ[0, 0, 0]
     assert 0.02 < grid.binary.float().mean() < 0.2
     r = rays(256)
-    s = grid.eval().sample(r, density_fn=sphere)
+    s = sampler.eval().sample(r, density_fn=sphere)
     # Rays through the dense sphere stop within a few samples of its surface.
     per_ray = torch.bincount(s.ray_indices, minlength=len(r)).float()
     assert per_ray.max() < 40 and per_ray.mean() > 0
@@ -95,8 +102,8 @@ def _sphere(x):
 
 def test_early_termination_drops_exactly_the_samples_behind_low_transmittance():
     from ppo_nerf.rendering import render_dense_reference
-    from ppo_nerf.samplers.base import terminate_early
-    from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+    from ppo_nerf.rendering import terminate_early
+    from ppo_nerf.samplers.bins import pack_dense, uniform_bins
 
     r = rays(32)
     starts, ends = uniform_bins(r, 192, False)
@@ -115,8 +122,8 @@ def test_early_termination_drops_exactly_the_samples_behind_low_transmittance():
 
 
 def test_early_termination_among_some_rays_leaves_the_others_whole():
-    from ppo_nerf.samplers.base import terminate_early
-    from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+    from ppo_nerf.rendering import terminate_early
+    from ppo_nerf.samplers.bins import pack_dense, uniform_bins
 
     r = rays(32)
     starts, ends = uniform_bins(r, 192, False)
@@ -131,8 +138,8 @@ def test_early_termination_among_some_rays_leaves_the_others_whole():
 
 def test_early_termination_evaluates_nothing_behind_an_opaque_surface():
     """Front to back in slices: the densities behind a ray's termination are never asked for."""
-    from ppo_nerf.samplers.base import terminate_early
-    from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+    from ppo_nerf.rendering import terminate_early
+    from ppo_nerf.samplers.bins import pack_dense, uniform_bins
 
     r = rays(32)
     starts, ends = uniform_bins(r, 192, False)

@@ -3,8 +3,8 @@
 import torch
 
 from ppo_nerf.rays import make_ray_bundle
-from ppo_nerf.samplers.occupancy import OccupancyGridConfig, OccupancyGridSampler
-from ppo_nerf.samplers.uniform import uniform_bins
+from ppo_nerf.samplers.occupancy import OccupancyGridConfig, OccupancyGrid
+from ppo_nerf.samplers.bins import uniform_bins
 from ppo_nerf.space import FAR_PLANE, SceneSpace, contract, contracted_span, uncontract
 
 BOX = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
@@ -95,7 +95,7 @@ def test_a_ray_that_misses_the_box_gets_its_closest_approach():
 
 
 def test_grid_cells_cover_contracted_space():
-    space_grid = OccupancyGridSampler(OccupancyGridConfig(resolution=16), BOX, unbounded=True)
+    space_grid = OccupancyGrid(OccupancyGridConfig(resolution=16), SceneSpace(BOX, unbounded=True))
     far = torch.tensor([[100.0, 0.0, 0.0], [-1e4, 3.0, 2.0]])
     cells = space_grid.cell_index(far)
     r = 16

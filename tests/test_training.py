@@ -86,8 +86,8 @@ def test_a_room_trains_unbounded_and_a_blender_scene_bounded(tiny_environment_ru
     assert json.loads((tiny_ppo_run / "config.json").read_text())["model"]["unbounded"] is False
     _, model, _, _ = load_run(tiny_environment_run, torch.device("cpu"))
     # the model's box is the room's inner box (aabb_scale 4: half-size 1.5 of the scene box's 6)
-    assert torch.allclose(model.field.aabb, torch.tensor([[-1.5] * 3, [1.5] * 3]))
-    assert model.space.unbounded and model.sampler.grid.unbounded
+    assert torch.allclose(model.space.aabb, torch.tensor([[-1.5] * 3, [1.5] * 3]))
+    assert model.space.unbounded and model.grid.space is model.space
     report = evaluate(tiny_environment_run, tmp_path / "room.json", device="cpu", quiet=True)
     assert report["results"]["psnr"] > 8.0 and report["results"]["samples_per_ray"] > 0
 
@@ -102,8 +102,10 @@ def test_unbounded_nerf_is_a_clear_error(tmp_path, small_config):
     with pytest.raises(TrainingError, match="unbounded scene needs the hash-grid field"):
         train(cfg, tmp_path / "run", quiet=True)
     cfg.model.unbounded = None  # chosen from the data: the original NeRF stays in the scene box
-    from ppo_nerf.engine.trainer import scene_box
+    from ppo_nerf.pipeline import fit_to_scene
     from ppo_nerf.data.dataset import load_dataset
 
     data = load_dataset(scene, "train")
-    assert torch.equal(scene_box(cfg, data), data.aabb) and cfg.model.unbounded is False
+    fitted, box = fit_to_scene(cfg, data)
+    assert torch.equal(box, data.aabb) and fitted.model.unbounded is False
+    assert cfg.model.unbounded is None  # the caller's config is not written to

@@ -133,7 +133,7 @@ def test_q8_decode_equals_the_reference(bundle, tiny_ppo_run):
     assert bool((err <= 0.5 * step + 2.0 ** -11 * x.abs() + 1e-7).all())
     # every other weight is float16, as in the f16 bundle
     assert torch.equal(bm.field.color_mlp[0].weight, model.field.color_mlp[0].weight.half().float())
-    assert torch.equal(bm.sampler.actor[0].weight, model.sampler.actor[0].weight.half().float())
+    assert torch.equal(bm.agent.actor[0].weight, model.agent.actor[0].weight.half().float())
 
 
 def test_bitfield_order():
@@ -209,9 +209,9 @@ def test_corrupt_bundles_name_the_file(bundle, tmp_path):
         load_bundle(b)
     with pytest.raises(BundleError, match="sampler 'ppo' is not in this bundle"):
         m = json.loads((bundle / "manifest.json").read_text())
-        from ppo_nerf.web.bundle import build_sampler
+        from ppo_nerf.web.bundle import build_model
         m["sampler"]["modes"] = ["uniform"]
-        build_sampler(m, {}, "ppo")
+        build_model(m, {}, "ppo")
 
 
 def test_v1_bundle_gets_a_one_line_message(bundle_f16, tmp_path, capsys):

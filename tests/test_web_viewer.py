@@ -132,8 +132,8 @@ def skipping_bundle(tiny_ppo_run, tmp_path_factory):
     """The tiny run with a policy that skips every even interval (output bias -20 there): its mask is not
     the gate, so a policy pass that ignores its weights, or outputs a constant, renders other samples."""
     def skip_even(model):
-        model.sampler.actor[-1].bias[0::2] = -20.0
-        model.sampler.actor[-1].bias[1::2] = 20.0
+        model.agent.actor[-1].bias[0::2] = -20.0
+        model.agent.actor[-1].bias[1::2] = 20.0
 
     return export_altered(tiny_ppo_run, tmp_path_factory.mktemp("skipping") / "bundle", skip_even)
 
@@ -154,7 +154,7 @@ def room_bundle(tiny_environment_run, tmp_path_factory):
     steps every cell is still occupied; half of them (at random) are emptied first, so that a cell looked up
     anywhere but where PyTorch looks changes the samples."""
     def empty_half(model):
-        grid = model.sampler.grid
+        grid = model.grid
         grid.binary.copy_(torch.rand(grid.binary.shape, generator=torch.Generator().manual_seed(0)) < 0.5)
 
     return export_altered(tiny_environment_run, tmp_path_factory.mktemp("room_bundle") / "bundle", empty_half)

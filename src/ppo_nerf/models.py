@@ -1,6 +1,14 @@
-"""Models: a field, a sampler and the volume renderer composed into `render_rays`."""
+"""Models: the scene's space, a field, a sampler (and what the sampler reads: the occupancy grid,
+the PPO agent) and the volume renderer, composed into ``render_rays``.
+
+A model owns one ``SceneSpace``: it makes the rays (clipped to the box, or out to the far plane
+of an unbounded scene), and the field, the grid, the samplers and the agent hold that same object
+rather than a box of their own.
+"""
 
 from __future__ import annotations
+
+from typing import Optional
 
 import torch
 from torch import nn
@@ -9,6 +17,8 @@ from ppo_nerf.rays import RayBundle, RaySamples
 from ppo_nerf.rendering import volume_render
 from ppo_nerf.samplers.base import Sampler
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
+from ppo_nerf.samplers.occupancy import OccupancyGrid
+from ppo_nerf.samplers.ppo_agent import PPOAgent
 from ppo_nerf.space import SceneSpace
 
 
@@ -17,15 +27,34 @@ class Model(nn.Module):
 
     field: nn.Module
     sampler: Sampler
+    grid: Optional[OccupancyGrid]
+    """The occupancy grid the sampler reads, refreshed by the training loop (None where none is read)."""
+    agent: Optional[PPOAgent]
+    """The PPO agent whose policy is the sampler, updated by the training loop (None for other samplers)."""
+
+    def __init__(self, space: SceneSpace):
+        super().__init__()
+        self.grid, self.agent = None, None
+        # The parts were built over ``space`` and hold it: the model adopts it, its box as a buffer so
+        # that moving the model moves it (not saved in the state dict: a checkpoint carries the box
+        # beside the weights, pipeline.model_state).
+        self.register_buffer("aabb", space.aabb.detach().clone().float(), persistent=False)
+        self.space = space
+        space.aabb = self.aabb
+
+    def _apply(self, fn, *args, **kwargs):
+        super()._apply(fn, *args, **kwargs)
+        self.space.aabb = self.aabb  # every part holds this one SceneSpace: it follows the buffer
+        return self
 
     def render_rays(self, rays: RayBundle, background: torch.Tensor) -> dict[str, torch.Tensor]:
         """rgb (R,3), opacity (R,), depth (R,), samples_per_ray (R,) (+ training extras)."""
         raise NotImplementedError
 
-    @property
-    def space(self) -> SceneSpace:
-        """The scene's box and whether space beyond it is contracted: what makes the model's rays."""
-        return self.field.space
+    def training_forward(self, rays: RayBundle, background: torch.Tensor, progress: float) -> dict:
+        """``render_rays`` of a training batch; ``out["rollout"]`` is what the agent's update needs
+        (None without an agent). ``progress``: the spent share of the training budget."""
+        raise NotImplementedError
 
     def density_fn(self, x: torch.Tensor) -> torch.Tensor:
         return self.field.density(x)
@@ -35,10 +64,6 @@ class Model(nn.Module):
 
     def param_groups(self, lr: float, eps: float, weight_decay_mlp: float) -> list[dict]:
         raise NotImplementedError
-
-    def update(self, step: int, **kwargs) -> dict[str, float]:
-        """After each optimiser step: the sampler's hook (grid refresh, PPO update)."""
-        return self.sampler.update(step, density_fn=self.density_fn, field=self.field, **kwargs)
 
 
 def shade(field: nn.Module, rays: RayBundle, samples: RaySamples, background: torch.Tensor) -> dict:
@@ -57,10 +82,13 @@ def shade(field: nn.Module, rays: RayBundle, samples: RaySamples, background: to
 class NGPModel(Model):
     """Hash-grid field with any single-pass sampler (uniform, occupancy grid, PPO)."""
 
-    def __init__(self, field: nn.Module, sampler: Sampler):
-        super().__init__()
+    def __init__(self, space: SceneSpace, field: nn.Module, sampler: Sampler,
+                 grid: Optional[OccupancyGrid] = None, agent: Optional[PPOAgent] = None):
+        super().__init__(space)
         self.field = field
         self.sampler = sampler
+        self.grid = grid
+        self.agent = agent
 
     def render_rays(self, rays: RayBundle, background: torch.Tensor) -> dict[str, torch.Tensor]:
         samples = self.sampler.sample(rays, density_fn=self.density_fn)
@@ -68,20 +96,25 @@ class NGPModel(Model):
         out["ray_samples"] = samples
         return out
 
+    def training_forward(self, rays: RayBundle, background: torch.Tensor, progress: float) -> dict:
+        samples, rollout = self.sampler.sample_train(rays, self.density_fn, progress)
+        out = shade(self.field, rays, samples, background)
+        out["ray_samples"], out["rollout"] = samples, rollout
+        return out
+
     def param_groups(self, lr: float, eps: float, weight_decay_mlp: float) -> list[dict]:
-        groups = [
+        # The PPO agent brings its own optimiser: its parameters are not in these groups.
+        return [
             {"params": self.field.grid_parameters(), "lr": lr, "eps": eps, "weight_decay": 0.0, "name": "grid"},
             {"params": self.field.mlp_parameters(), "lr": lr, "eps": eps, "weight_decay": weight_decay_mlp, "name": "mlp"},
         ]
-        # A learning sampler (PPO) brings its own optimiser: its parameters are not in these groups.
-        return groups
 
 
 class VanillaNeRFModel(Model):
     """The original NeRF: a coarse and a fine network, hierarchical sampling, both supervised."""
 
-    def __init__(self, coarse: nn.Module, fine: nn.Module, sampler: HierarchicalSampler):
-        super().__init__()
+    def __init__(self, space: SceneSpace, coarse: nn.Module, fine: nn.Module, sampler: HierarchicalSampler):
+        super().__init__(space)
         self.coarse = coarse
         self.field = fine
         self.sampler = sampler
@@ -100,12 +133,12 @@ class VanillaNeRFModel(Model):
         out["ray_samples"] = fine_samples
         return out
 
+    def training_forward(self, rays: RayBundle, background: torch.Tensor, progress: float) -> dict:
+        return {**self.render_rays(rays, background), "rollout": None}
+
     def training_loss(self, out: dict, target: torch.Tensor) -> torch.Tensor:
         return torch.mean((out["rgb"] - target) ** 2) + torch.mean((out["rgb_coarse"] - target) ** 2)
 
     def param_groups(self, lr: float, eps: float, weight_decay_mlp: float) -> list[dict]:
         return [{"params": list(self.coarse.parameters()) + list(self.field.parameters()), "lr": lr, "eps": eps,
                  "weight_decay": weight_decay_mlp, "name": "mlp"}]
-
-    def update(self, step: int, **kwargs) -> dict[str, float]:
-        return {}

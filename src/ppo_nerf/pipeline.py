@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Optional
@@ -10,15 +11,18 @@ import torch
 
 from ppo_nerf.checkpoints import list_checkpoints, read_checkpoint
 from ppo_nerf.configs import RunConfig, config_from_dict, config_to_dict
-from ppo_nerf.errors import CheckpointError, PPONeRFError
+from ppo_nerf.data.dataset import SceneDataset
+from ppo_nerf.errors import CheckpointError, PPONeRFError, TrainingError
 from ppo_nerf.fields.nerf import NeRFField
-from ppo_nerf.fields.ngp import NGPField
+from ppo_nerf.fields.ngp import NGPField, max_resolution_from_scene
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model, NGPModel, VanillaNeRFModel
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
-from ppo_nerf.samplers.occupancy import OccupancyGridSampler
+from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
+from ppo_nerf.samplers.ppo_agent import PPOAgent
 from ppo_nerf.samplers.uniform import UniformSampler
+from ppo_nerf.space import SceneSpace
 
 
 def resolve_device(name: str) -> torch.device:
@@ -31,6 +35,28 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def fit_to_scene(cfg: RunConfig, data: SceneDataset) -> tuple[RunConfig, torch.Tensor]:
+    """``cfg`` with what the scene decides filled in, and the box (2, 3) the model is built over.
+
+    Returns a new config (``cfg`` is not changed): bounded or unbounded (``model.unbounded``, chosen
+    from the data where it is None: unbounded where the instant-ngp ``aabb_scale`` is above 1), and
+    the hash grid's N_max from the images and the cameras where ``auto_max_resolution`` asks. The
+    trainer saves that config, so eval, render and export rebuild the same model without the data.
+    The box is the scene box, or an unbounded scene's inner box."""
+    cfg = copy.deepcopy(cfg)
+    m = cfg.model
+    if m.unbounded is None:
+        m.unbounded = m.field_type == "ngp" and data.aabb_scale > 1
+    if m.unbounded and m.field_type != "ngp":
+        raise TrainingError(f"{cfg.method}: an unbounded scene needs the hash-grid field (model.unbounded=false "
+                           "trains the original NeRF inside the scene box)")
+    box = data.inner_aabb if m.unbounded else data.aabb
+    if m.field_type == "ngp" and m.auto_max_resolution:
+        m.ngp.grid.max_resolution = max_resolution_from_scene(box, data.focal, data.camera_distance,
+                                                              unbounded=bool(m.unbounded))
+    return cfg, box
+
+
 def build_model(cfg: RunConfig, aabb: torch.Tensor) -> Model:
     """The model of ``cfg`` over the box ``aabb`` (2, 3): the scene box, or the inner box of an
     unbounded scene (``cfg.model.unbounded``)."""
@@ -39,20 +65,24 @@ def build_model(cfg: RunConfig, aabb: torch.Tensor) -> Model:
     if m.field_type == "nerf":
         if kind != "hierarchical":
             raise PPONeRFError(f"the nerf field needs the hierarchical sampler, not {kind!r}")
-        return VanillaNeRFModel(NeRFField(m.nerf, aabb), NeRFField(m.nerf, aabb), HierarchicalSampler(m.sampler.hierarchical))
+        space = SceneSpace(aabb)
+        return VanillaNeRFModel(space, NeRFField(m.nerf, space), NeRFField(m.nerf, space),
+                                HierarchicalSampler(m.sampler.hierarchical))
     if m.field_type != "ngp":
         raise PPONeRFError(f"unknown field {m.field_type!r}: expected ngp or nerf")
-    unbounded = bool(m.unbounded)
-    field = NGPField(m.ngp, aabb, unbounded)
+    space = SceneSpace(aabb, bool(m.unbounded))
+    field = NGPField(m.ngp, space)
     if kind == "uniform":
-        sampler = UniformSampler(m.sampler.uniform)
-    elif kind == "occupancy":
-        sampler = OccupancyGridSampler(m.sampler.occupancy, aabb, unbounded)
-    elif kind == "ppo":
-        sampler = PPOSampler(m.sampler.ppo, aabb, unbounded)
-    else:
-        raise PPONeRFError(f"unknown sampler {kind!r}")
-    return NGPModel(field, sampler)
+        return NGPModel(space, field, UniformSampler(m.sampler.uniform))
+    if kind == "occupancy":
+        grid = OccupancyGrid(m.sampler.occupancy, space)
+        return NGPModel(space, field, OccupancyGridSampler(m.sampler.occupancy, grid), grid=grid)
+    if kind == "ppo":
+        c = m.sampler.ppo
+        grid = OccupancyGrid(c.occupancy, space) if c.uses_grid else None
+        agent = PPOAgent(c, space)
+        return NGPModel(space, field, PPOSampler(c, agent, grid), grid=grid, agent=agent)
+    raise PPONeRFError(f"unknown sampler {kind!r}")
 
 
 def model_state(model: Model, aabb: torch.Tensor) -> dict:
@@ -98,10 +128,33 @@ def restore_model(cfg: RunConfig, state: dict, path: Path) -> Model:
     """The model of ``cfg`` with a checkpoint's weights (CheckpointError naming ``path`` if they do not fit)."""
     try:
         model = build_model(cfg, state["aabb"])
-        model.load_state_dict(state["model"])
+        model.load_state_dict(upgrade_state_dict(state["model"], model))
     except PPONeRFError:
         raise
     except Exception as e:  # another preset's or another size's weights
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CheckpointError(f"{path}: corrupt or incompatible checkpoint ({msg[:200]})") from None
     return model
+
+
+# Where a state dict's entries lived before the model owned its box, its grid and its agent.
+_RENAMED = (("sampler.grid.", "grid."), ("sampler.actor.", "agent.actor."), ("sampler.critic.", "agent.critic."),
+            ("sampler.occs", "grid.occs"), ("sampler.binary", "grid.binary"))
+
+
+def upgrade_state_dict(state: dict, model: Model) -> dict:
+    """A state dict of an earlier layout in this one: the per-part ``aabb`` buffers dropped (the box is
+    the checkpoint's ``aabb``), the grid and the agent under the model's names; a grid the model does
+    not keep (one the agent never read, hence never refreshed) left out."""
+    out = {}
+    for key, value in state.items():
+        if key.endswith("aabb") and key.count(".") == 1:
+            continue
+        for old, new in _RENAMED:
+            if key.startswith(old):
+                key = new + key[len(old):]
+                break
+        if key.startswith("grid.") and model.grid is None:
+            continue
+        out[key] = value
+    return out

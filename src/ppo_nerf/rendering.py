@@ -1,16 +1,35 @@
-"""Volume rendering over packed samples (Max 1995; Mildenhall et al. 2020, Eq. 3).
+"""All of the volume-rendering maths, in one module (Max 1995; Mildenhall et al. 2020, Eq. 3), as
+nerfacc's ``volrend.py`` holds it: opacity from density, transmittance, weights, compositing,
+and early ray termination.
 
-The fast path works on packed samples with segment sums; ``render_dense_reference`` is the
-plain (R, K) implementation the tests hold it equal to.
+Two layouts:
+- packed samples (``RaySamples``: every ray's kept intervals concatenated): what the field is
+  evaluated on; segment sums per ray;
+- dense (R, K) intervals with a mask: every candidate interval of each ray, what the PPO agent's
+  counterfactual rewards, the transmittance rule and the tests' references work on.
+
+``alpha_from_density`` is the one definition of an interval's opacity; the packed transmittance
+(``render_weights``) and the dense one (``transmittance_dense``) are the same product in two layouts,
+and the tests hold them equal.
 """
 
 from __future__ import annotations
 
+from typing import Callable, Optional
+
 import torch
 
-from ppo_nerf.rays import RaySamples
+from ppo_nerf.rays import RayBundle, RaySamples
+
+DensityFn = Callable[[torch.Tensor], torch.Tensor]  # world positions (N, 3) -> sigma (N,)
 
 
+def alpha_from_density(sigma: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Opacity of an interval of length ``delta`` at density ``sigma``: 1 - exp(-sigma * delta)."""
+    return 1.0 - torch.exp(-sigma * delta)
+
+
+# ---------------------------------------------------------------- packed samples
 def ray_offsets(ray_indices: torch.Tensor, n_rays: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Start offset and count of each ray's samples in a packed, ray-sorted array: (R,), (R,)."""
     counts = torch.bincount(ray_indices, minlength=n_rays)
@@ -35,14 +54,13 @@ def exclusive_segment_cumsum(values: torch.Tensor, ray_indices: torch.Tensor, n_
 
 
 def render_weights(samples: RaySamples, sigmas: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Weights w_i = T_i * (1 - exp(-sigma_i * delta_i)) of packed samples.
+    """Weights w_i = T_i * alpha_i of packed samples, T_i = exp(-sum_{j<i} sigma_j delta_j).
 
     sigmas: (S,). Returns weights (S,), transmittance before each sample T_i (S,), alphas (S,).
     """
     delta = samples.t_ends - samples.t_starts
-    sigma_delta = sigmas * delta  # (S,)
-    transmittance = torch.exp(-exclusive_segment_cumsum(sigma_delta, samples.ray_indices, samples.n_rays))
-    alphas = 1.0 - torch.exp(-sigma_delta)
+    transmittance = torch.exp(-exclusive_segment_cumsum(sigmas * delta, samples.ray_indices, samples.n_rays))
+    alphas = alpha_from_density(sigmas, delta)
     return transmittance * alphas, transmittance, alphas
 
 
@@ -72,16 +90,72 @@ def volume_render(samples: RaySamples, sigmas: torch.Tensor, rgbs: torch.Tensor,
             "samples_per_ray": samples_per_ray}
 
 
+def terminate_early(samples: RaySamples, rays: RayBundle, density_fn: Optional[DensityFn], threshold: float,
+                    among: Optional[torch.Tensor] = None, first_slice: int = 8) -> RaySamples:
+    """Early ray termination (Instant-NGP; nerfacc's ``render_visibility_from_density``): drop every
+    sample whose transmittance in front of it is below ``threshold``, as it could add at most that
+    much to the pixel.
+
+    The density is evaluated front to back in slices of each ray's samples (``first_slice`` of them,
+    then twice as many each round), and a ray whose transmittance has fallen below ``threshold`` is
+    not evaluated further: what lies behind an opaque surface (the far side of an object, the space
+    behind a wall) costs no density evaluation. The samples kept are those of one pass over them all.
+
+    ``among`` (R,) bool limits it to some rays (the PPO sampler's exploration rays); the others keep
+    all their samples. ``threshold <= 0`` or no ``density_fn`` keeps everything.
+    """
+    if threshold <= 0 or density_fn is None or len(samples) == 0:
+        return samples
+    n = samples.n_rays
+    sel = torch.ones(len(samples), dtype=torch.bool, device=samples.ray_indices.device) if among is None \
+        else among[samples.ray_indices]  # (S,)
+    if not sel.any():
+        return samples
+    offsets, _ = ray_offsets(samples.ray_indices, n)
+    rank = torch.arange(len(samples), device=sel.device) - offsets[samples.ray_indices]  # (S,) place on its ray
+    depth = torch.zeros(n, dtype=torch.float64, device=sel.device)  # optical depth of each ray so far
+    alive = torch.ones(n, dtype=torch.bool, device=sel.device)
+    keep = torch.ones(len(samples), dtype=torch.bool, device=sel.device)
+    evaluated = ~sel
+    lo, width = 0, first_slice
+    while True:
+        part = sel & (rank >= lo) & (rank < lo + width) & alive[samples.ray_indices]
+        idx = part.nonzero(as_tuple=True)[0]
+        if len(idx) == 0:
+            break
+        sub = samples.select(part)
+        sigma_delta = (density_fn(sub.positions(rays)) * (sub.t_ends - sub.t_starts)).double()
+        before = depth[sub.ray_indices] + exclusive_segment_cumsum(sigma_delta, sub.ray_indices, n)
+        keep[idx[torch.exp(-before) < threshold]] = False
+        depth = depth + accumulate(sigma_delta, sub.ray_indices, n)
+        alive = torch.exp(-depth) >= threshold
+        evaluated[idx] = True
+        lo, width = lo + width, 2 * width
+    keep &= evaluated  # the rest lies behind a ray's termination
+    return samples.select(keep)
+
+
+# ---------------------------------------------------------------- dense (R, K) intervals
+def transmittance_dense(alphas: torch.Tensor) -> torch.Tensor:
+    """T_i = prod_{j<i} (1 - alpha_j) along each row of (R, K) opacities (exclusive: in front of i)."""
+    return torch.cumprod(torch.cat([torch.ones_like(alphas[:, :1]), 1.0 - alphas[:, :-1]], 1), 1)
+
+
+def composite_dense(alphas: torch.Tensor, rgbs: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
+    """Colour of dense intervals: alphas (R, K) (zero where an interval is skipped), rgbs (R, K, 3),
+    background (3,) or (R, 3) -> (R, 3)."""
+    w = transmittance_dense(alphas) * alphas
+    return (w[..., None] * rgbs).sum(1) + (1.0 - w.sum(1))[:, None] * background
+
+
 def render_dense_reference(t_starts: torch.Tensor, t_ends: torch.Tensor, sigmas: torch.Tensor, rgbs: torch.Tensor,
                            mask: torch.Tensor, background: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Plain reference on a dense (R, K) layout; masked-out bins contribute nothing.
+    """Plain reference of ``volume_render`` on a dense (R, K) layout; masked-out bins contribute nothing.
 
     t_starts, t_ends, sigmas, mask: (R, K); rgbs: (R, K, 3); background (3,).
     """
-    sigma_delta = torch.where(mask, sigmas * (t_ends - t_starts), torch.zeros_like(sigmas))
-    alphas = 1.0 - torch.exp(-sigma_delta)
-    trans = torch.cumprod(torch.cat([torch.ones_like(alphas[:, :1]), 1.0 - alphas[:, :-1]], 1), 1)
-    weights = trans * alphas  # (R, K)
+    alphas = torch.where(mask, alpha_from_density(sigmas, t_ends - t_starts), torch.zeros_like(sigmas))
+    weights = transmittance_dense(alphas) * alphas  # (R, K)
     opacity = weights.sum(1)
     rgb = (weights[..., None] * rgbs).sum(1) + (1 - opacity)[:, None] * background
     depth = (weights * 0.5 * (t_starts + t_ends)).sum(1) / opacity.clamp_min(1e-10)

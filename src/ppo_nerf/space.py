@@ -68,11 +68,20 @@ class SceneSpace:
         """Half the box's largest side: the contraction's unit (a cube around non-cubic boxes)."""
         return 0.5 * (self.aabb[1] - self.aabb[0]).max()
 
+    @property
+    def diagonal(self) -> float:
+        """Length of the box's diagonal (the occupancy grid's step: it over the number of bins)."""
+        return float((self.aabb[1] - self.aabb[0]).norm())
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """World points (..., 3) in units of the box: its centre at 0, its largest side [-1, 1]."""
+        return (x - self.centre) / self.half
+
     def to_unit(self, x: torch.Tensor) -> torch.Tensor:
         """World points (N, 3) -> the grids' coordinates in [0, 1]^3 (clamped)."""
         if not self.unbounded:
             return ((x - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)
-        return ((contract((x - self.centre) / self.half) + 2.0) / 4.0).clamp(0.0, 1.0)
+        return ((contract(self.normalize(x)) + 2.0) / 4.0).clamp(0.0, 1.0)
 
     def from_unit(self, u: torch.Tensor) -> torch.Tensor:
         """The grids' coordinates (N, 3) in [0, 1)^3 -> world points (the inverse of ``to_unit``)."""
@@ -85,7 +94,7 @@ class SceneSpace:
         1 inside the box, |x_n|^2 beyond it (the contraction's radial derivative is 1 / |x_n|^2)."""
         if not self.unbounded:
             return torch.ones(x.shape[0], dtype=x.dtype, device=x.device)
-        n = ((x - self.centre) / self.half).abs().amax(dim=-1)
+        n = self.normalize(x).abs().amax(dim=-1)
         return n.clamp_min(1.0) ** 2
 
     def ray_bundle(self, origins: torch.Tensor, directions: torch.Tensor, min_near: float = 0.0) -> RayBundle:

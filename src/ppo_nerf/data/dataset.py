@@ -39,10 +39,24 @@ class SceneDataset:
     aabb_scale: float = 1.0  # instant-ngp's aabb_scale (1 for Blender): above 1, the scene is unbounded
 
     @property
+    def centre(self) -> torch.Tensor:
+        """The scene box's centre (3,)."""
+        return 0.5 * (self.aabb[0] + self.aabb[1])
+
+    @property
     def inner_aabb(self) -> torch.Tensor:
         """The object's box (2, 3): the scene box shrunk by ``aabb_scale`` about its centre."""
-        centre = 0.5 * (self.aabb[0] + self.aabb[1])
-        return centre + (self.aabb - centre) / self.aabb_scale
+        return self.centre + (self.aabb - self.centre) / self.aabb_scale
+
+    @property
+    def focal(self) -> float:
+        """The cameras' median focal length in pixels."""
+        return float(self.cameras.fx.median())
+
+    @property
+    def camera_distance(self) -> float:
+        """The cameras' median distance from the scene box's centre."""
+        return float((self.cameras.c2w[:, :3, 3] - self.centre).norm(dim=-1).median())
 
     def rgb(self, background: torch.Tensor) -> torch.Tensor:
         """Images composited on ``background`` (3,): rgb * a + bg * (1 - a) -> (N, H, W, 3)."""

@@ -99,17 +99,18 @@ def session(device_name: str, timeout_minutes: float = 30.0) -> Iterator[tuple[W
 
 
 class FieldStep(nn.Module):
-    """What DistributedDataParallel wraps: one training forward (render, loss) whose parameters are
-    exactly the optimiser's, so DDP all-reduces the field's gradients and nothing else (the PPO
-    agent's networks learn in their own update)."""
+    """One training forward (render, loss) whose parameters are exactly the optimiser's: what
+    DistributedDataParallel wraps under torchrun, so DDP all-reduces the field's gradients and
+    nothing else (the PPO agent's networks learn in their own update), and the step of a single
+    process as it is."""
 
     def __init__(self, model: Model, params: list[nn.Parameter]):
         super().__init__()
         self.params = nn.ParameterList(params)
         object.__setattr__(self, "model", model)  # not a submodule: DDP must not see the sampler's weights
 
-    def forward(self, rays, background, target):
-        out = self.model.render_rays(rays, background)
+    def forward(self, rays, background, target, progress: float):
+        out = self.model.training_forward(rays, background, progress)
         loss = self.model.training_loss(out, target)
         if not loss.requires_grad:
             # No sample reached the field on this rank (every ray culled): a zero gradient still has to
@@ -118,13 +119,16 @@ class FieldStep(nn.Module):
         return loss, out
 
 
-def wrap(model: Model, optimizer: torch.optim.Optimizer, device: torch.device) -> nn.Module:
-    """The DDP-wrapped training step over the optimiser's parameters (rank 0's values broadcast
-    first); the whole model (the PPO networks and the grids too) is made rank 0's as well."""
+def field_step(model: Model, optimizer: torch.optim.Optimizer, device: torch.device, ddp: bool) -> nn.Module:
+    """The training step's forward over the optimiser's parameters: a ``FieldStep``, wrapped in DDP
+    under torchrun (rank 0's values broadcast first; the whole model, the PPO networks and the grids
+    too, is made rank 0's as well)."""
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    if not ddp:
+        return FieldStep(model, params)
     from torch.nn.parallel import DistributedDataParallel
 
     collectives.broadcast_module_(model)
-    params = [p for g in optimizer.param_groups for p in g["params"]]
     # FieldStep holds parameters only, no buffers: nothing for DDP to sync in each forward.
     return DistributedDataParallel(FieldStep(model, params), device_ids=[device] if device.type == "cuda" else None)
 

@@ -54,13 +54,15 @@ def set_rng_state(state: dict) -> None:
 def capture(progress: Progress, optimizer: torch.optim.Optimizer, model: Model) -> dict:
     """The checkpoint's ``train_state``."""
     return {"progress": asdict(progress), "optimizer": optimizer.state_dict(),
-            "sampler": model.sampler.training_state(), "rng": rng_state()}
+            "agent": model.agent.training_state() if model.agent is not None else {}, "rng": rng_state()}
 
 
 def restore(state: dict, optimizer: torch.optim.Optimizer, model: Model) -> Progress:
     """Puts a ``train_state`` back (the model's own weights are restored from the checkpoint's
     state dict first); the generators last, as the caller is about to take the next step."""
     optimizer.load_state_dict(state["optimizer"])
-    model.sampler.load_training_state(state["sampler"])
+    if model.agent is not None:
+        # "sampler": where checkpoints before the agent had its own home kept its Adam
+        model.agent.load_training_state(state.get("agent") or state["sampler"])
     set_rng_state(state["rng"])
     return Progress(**state["progress"])

@@ -1,7 +1,9 @@
 """The training loop: random rays from all training images -> sampler -> field -> renderer -> MSE.
 
-Read top to bottom: setup (or resume), then one step (learning rate, rays, render, loss, Adam,
-sampler hook, batch resize), then logging, validation and checkpoints; last, how the run ended.
+Read top to bottom (``Trainer``): setup (or resume); ``train_step``, one step on a screen (learning
+rate, rays, render, loss, Adam, the occupancy grid's refresh and the PPO agent's update, by name,
+batch resize); ``run``, the loop around it with logging, validation and checkpoints; ``finish``,
+how the run ended.
 
 Under ``torchrun`` every rank runs this same loop on its own rays and DistributedDataParallel keeps
 the field one model (engine/distributed.py says what is shared how); rank 0 writes the run folder.
@@ -14,10 +16,12 @@ kept as they were).
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import math
 import sys
 import time
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Optional
@@ -27,7 +31,7 @@ from tqdm.auto import tqdm
 
 from ppo_nerf.checkpoints import latest_good_checkpoint, save_checkpoint
 from ppo_nerf.configs import RunConfig
-from ppo_nerf.data.dataset import SceneDataset, load_dataset
+from ppo_nerf.data.dataset import load_dataset
 from ppo_nerf.data.images import composite
 from ppo_nerf.engine import distributed
 from ppo_nerf.engine import state as train_state
@@ -39,34 +43,13 @@ from ppo_nerf.engine.signals import NAMES, StopRequests
 from ppo_nerf.engine.validation import Validator
 from ppo_nerf.errors import TrainingError
 from ppo_nerf.eval.metrics import psnr_from_mse
-from ppo_nerf.eval.scene_info import scene_info, write_scene_info
-from ppo_nerf.fields.ngp import max_resolution_from_scene
+from ppo_nerf.eval.scene_info import write_scene_info
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
-from ppo_nerf.pipeline import build_model, model_state, restore_model, save_config
+from ppo_nerf.pipeline import build_model, fit_to_scene, model_state, restore_model, save_config
 
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}
 """How `ppo-nerf train` exits after a signal (128 + the signal's number, as shells report it)."""
-
-
-def scene_box(cfg: RunConfig, data: SceneDataset) -> torch.Tensor:
-    """Bounded or unbounded (``cfg.model.unbounded``, chosen from the data where it is None and saved
-    so), and the box (2, 3) the model is built over: the scene box, or an unbounded scene's inner box."""
-    m = cfg.model
-    if m.unbounded is None:
-        m.unbounded = m.field_type == "ngp" and data.aabb_scale > 1
-    if m.unbounded and m.field_type != "ngp":
-        raise TrainingError(f"{cfg.method}: an unbounded scene needs the hash-grid field (model.unbounded=false "
-                            "trains the original NeRF inside the scene box)")
-    return data.inner_aabb if m.unbounded else data.aabb
-
-
-def set_scene_resolution(cfg: RunConfig, data: SceneDataset, aabb: torch.Tensor) -> None:
-    """The hash grid's N_max from the images and the cameras, where the config asks for it."""
-    if cfg.model.field_type == "ngp" and cfg.model.auto_max_resolution:
-        info = scene_info(data)
-        cfg.model.ngp.grid.max_resolution = max_resolution_from_scene(aabb, info["focal"], info["camera_distance"],
-                                                                      unbounded=bool(cfg.model.unbounded))
 
 
 def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
@@ -75,183 +58,214 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
     from its last good checkpoint). Returns a summary dict; ``summary["stopped_by"]`` says why it ended.
     Under torchrun, every rank calls this; only rank 0 prints and writes."""
     with distributed.session(cfg.device) as (world, device):
-        return _train(cfg, Path(run_dir), world, device, quiet or not world.is_main, on_step, resume)
+        trainer = Trainer(cfg, Path(run_dir), world, device, quiet or not world.is_main, resume)
+        return trainer.run(on_step)
 
 
-def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torch.device, quiet: bool,
-           on_step: Optional[Callable[[int, Model], None]], resume: bool) -> dict:
-    torch.manual_seed(cfg.seed)
-    tc = cfg.train
-    main = world.is_main
-    say = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
+@dataclass
+class StepStats:
+    """What one training step reports to the loop: over every rank, for the log and the batch size."""
 
-    # ---- setup: data, model, optimiser, checks, logs
-    train_data = load_dataset(cfg.data, "train", cfg.downscale)
-    val_data = load_dataset(cfg.data, "val", cfg.downscale)
-    box = scene_box(cfg, train_data)
-    set_scene_resolution(cfg, train_data, box)
-    model = build_model(cfg, box).to(device).train()
-    space = model.space
-    optimizer = make_optimizer(model, tc)
-    progress = train_state.Progress(n_rays=tc.initial_rays)
-    if resume:
-        path, ckpt = latest_good_checkpoint(run_dir, warn=say, require="train_state")
-        model.load_state_dict(restore_model(cfg, ckpt, path).state_dict())
-        progress = train_state.restore(ckpt["train_state"], optimizer, model)
-        say(f"resuming {run_dir} from {path.name} (step {progress.step}, {progress.elapsed:.0f} s trained)")
-    # Each rank its own rays from here on (rank 0 goes on with the run's own generator).
-    distributed.seed_rank(world, cfg.seed, progress.step)
-    step_fn = distributed.wrap(model, optimizer, device) if world.distributed else None
-    if main:
-        check_output_folder(run_dir, checkpoint_bytes(model, optimizer), tc.keep_checkpoints + 1)
-    cfg.sessions = tuple(cfg.sessions) + ({"started_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                                           "from_step": progress.step, "max_steps": tc.max_steps,
-                                           "max_time": tc.max_time, "resumed": resume,
-                                           "world_size": world.world_size},)
-    if main:
-        save_config(run_dir, cfg)
-        write_scene_info(run_dir, train_data)
-    pixels = PixelSampler(train_data, device)
-    eval_bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
-    validator = Validator(val_data, space, device, eval_bg.cpu(), chunk=tc.render_chunk) if main else None
-    log = RunLog(run_dir) if main else NullLog()
+    loss: float
+    """The step's mean loss (meaningless where ``finite`` is False)."""
+    finite: bool
+    """Loss and gradients were finite, so the step was taken (else it was skipped)."""
+    n_samples: int
+    """Samples the field evaluated in the step."""
+    n_rays: int
+    """Rays in the step's batch."""
+    hooks: dict
+    """What the occupancy grid's refresh and the agent's update logged."""
 
-    def checkpoint() -> Path:
-        state = {**model_state(model, box), "train_state": train_state.capture(progress, optimizer, model)}
-        return save_checkpoint(run_dir, state, progress.step, keep=tc.keep_checkpoints, keep_every=tc.keep_every)
 
-    p = progress
-    t0 = time.perf_counter() - p.elapsed  # the budget counts every session of the run
-    last_val = -math.inf
-    val = {}
-    nonfinite_streak = 0
-    stopped_by = "max_steps"
-    last_saved: Optional[Path] = path if resume else None
-    # The bar counts seconds under a time budget, steps otherwise.
-    by_time = tc.max_time is not None
-    bar = tqdm(total=round(tc.max_time) if by_time else tc.max_steps, initial=round(p.elapsed) if by_time else p.step,
-               unit="s" if by_time else "step", disable=quiet, dynamic_ncols=True, desc=cfg.method, mininterval=1.0)
-    window = _Window()
-    stop = StopRequests(quiet)
-    with stop:
-        try:
-            while p.step < tc.max_steps:
-                # Rank 0's clock and any rank's signal: every rank decides alike, at the same step.
-                p.elapsed, signum = distributed.rank0_clock(time.perf_counter() - t0, stop.signum)
-                if tc.max_time is not None and p.elapsed >= tc.max_time:
-                    stopped_by = "max_time"
-                    break
-                if signum:
-                    stopped_by = NAMES.get(signum, "SIGTERM")
-                    break
-                p.step += 1
-                step = p.step
-                # ---- one step
-                progress_frac = budget_progress(step, p.elapsed, tc)
-                set_lr(optimizer, lr_scale(step, progress_frac, tc))
+class Trainer:
+    """Setup (here), then ``train_step`` until the budget, a signal or non-finite values end the run
+    (``run``), then ``finish``: the last checkpoint, validation and the summary."""
 
-                rays, rgba = pixels(p.n_rays, space)
-                bg = torch.rand(p.n_rays, 3, device=device) if tc.random_background else eval_bg.expand(p.n_rays, 3)
-                target = composite(rgba, bg)
-                if step_fn is not None:
-                    loss, out = step_fn(rays, bg, target)  # DDP: the backward all-reduces the gradients
-                else:
-                    out = model.render_rays(rays, bg)
-                    loss = model.training_loss(out, target)
-                optimizer.zero_grad(set_to_none=True)
-                loss_finite = bool(torch.isfinite(loss))
-                finite = loss_finite
-                if finite or step_fn is not None:
-                    # Under DDP every rank joins the all-reduce, a non-finite loss too: the mean gradient
-                    # is then non-finite on every rank, and every rank skips the step alike.
-                    loss.backward()
-                    finite = _gradients_finite(optimizer)
-                if finite:
-                    optimizer.step()
-                    hook_stats = model.update(step, rays=rays, out=out, target=target, background=bg,
-                                              progress=progress_frac)
-                    nonfinite_streak = 0
-                else:
-                    # A NaN or inf would reach Adam's moments and from there every hash entry: skip the
-                    # step for the field and the sampler alike.
-                    optimizer.zero_grad(set_to_none=True)
-                    hook_stats = {}
-                    p.skipped_steps += 1
-                    nonfinite_streak += 1
-                    if nonfinite_streak >= tc.max_nonfinite_steps:
+    def __init__(self, cfg: RunConfig, run_dir: Path, world: distributed.World, device: torch.device,
+                 quiet: bool, resume: bool):
+        torch.manual_seed(cfg.seed)
+        self.run_dir, self.world, self.device, self.quiet, self.resume = run_dir, world, device, quiet, resume
+        self.say = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
+        train_data = load_dataset(cfg.data, "train", cfg.downscale)
+        val_data = load_dataset(cfg.data, "val", cfg.downscale)
+        cfg, self.box = fit_to_scene(cfg, train_data)
+        self.model = model = build_model(cfg, self.box).to(device).train()
+        self.optimizer = make_optimizer(model, cfg.train)
+        self.progress = train_state.Progress(n_rays=cfg.train.initial_rays)
+        self.last_saved: Optional[Path] = None
+        if resume:
+            path, ckpt = latest_good_checkpoint(run_dir, warn=self.say, require="train_state")
+            model.load_state_dict(restore_model(cfg, ckpt, path).state_dict())
+            self.progress = train_state.restore(ckpt["train_state"], self.optimizer, model)
+            self.last_saved = path
+            self.say(f"resuming {run_dir} from {path.name} (step {self.progress.step}, "
+                     f"{self.progress.elapsed:.0f} s trained)")
+        # Each rank its own rays from here on (rank 0 goes on with the run's own generator).
+        distributed.seed_rank(world, cfg.seed, self.progress.step)
+        # One path for one process and for DDP: the step's forward is a FieldStep either way.
+        self.step_fn = distributed.field_step(model, self.optimizer, device, world.distributed)
+        if world.is_main:
+            check_output_folder(run_dir, checkpoint_bytes(model, self.optimizer), cfg.train.keep_checkpoints + 1)
+        session = {"started_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                   "from_step": self.progress.step, "max_steps": cfg.train.max_steps,
+                   "max_time": cfg.train.max_time, "resumed": resume, "world_size": world.world_size}
+        self.cfg = cfg = dataclasses.replace(cfg, sessions=tuple(cfg.sessions) + (session,))
+        if world.is_main:
+            save_config(run_dir, cfg)
+            write_scene_info(run_dir, train_data)
+        self.pixels = PixelSampler(train_data, device)
+        self.eval_bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
+        self.validator = Validator(val_data, model.space, device, self.eval_bg.cpu(),
+                                   chunk=cfg.train.render_chunk) if world.is_main else None
+        self.log = RunLog(run_dir) if world.is_main else NullLog()
+
+    def train_step(self) -> StepStats:
+        """One optimisation step: learning rate, rays, render, loss, backward, Adam, then the grid's
+        refresh and the agent's update, and the next batch's size."""
+        p, tc, model, opt = self.progress, self.cfg.train, self.model, self.optimizer
+        p.step += 1
+        progress = budget_progress(p.step, p.elapsed, tc)
+        set_lr(opt, lr_scale(p.step, progress, tc))
+        rays, rgba = self.pixels(p.n_rays, model.space)
+        bg = torch.rand(p.n_rays, 3, device=self.device) if tc.random_background else self.eval_bg.expand(p.n_rays, 3)
+        target = composite(rgba, bg)
+        loss, out = self.step_fn(rays, bg, target, progress)  # under DDP the backward all-reduces the gradients
+        opt.zero_grad(set_to_none=True)
+        loss_finite = bool(torch.isfinite(loss))
+        # A non-finite loss is backpropagated all the same: under DDP every rank must join the
+        # all-reduce, and the mean gradient is then non-finite on every rank, which skips alike.
+        loss.backward()
+        finite = loss_finite and _gradients_finite(opt)
+        hooks: dict = {}
+        if finite:
+            opt.step()
+            if model.grid is not None:
+                hooks.update(model.grid.update(p.step, model.density_fn))
+            if model.agent is not None:
+                hooks.update(model.agent.update(out["rollout"], model.field, target, bg, p.step))
+        else:
+            # A NaN or inf would reach Adam's moments and from there every hash entry: the field, the
+            # grid and the agent all skip the step.
+            opt.zero_grad(set_to_none=True)
+            p.skipped_steps += 1
+        loss_value, loss_finite, n_samples, step_rays = distributed.global_step_stats(
+            float(loss.detach()), loss_finite, int(out["samples_per_ray"].sum()), p.n_rays)
+        p.rays_seen += step_rays
+        # Keep the samples per step (per rank) near the target: this bounds time and memory per step.
+        ratio = tc.target_samples_per_step * self.world.world_size / max(n_samples, 1)
+        p.n_rays = int(min(max(p.n_rays * min(max(ratio, 0.5), 2.0), tc.min_rays), tc.max_rays))
+        return StepStats(loss_value, finite and loss_finite, n_samples, step_rays, hooks)
+
+    def run(self, on_step: Optional[Callable[[int, Model], None]] = None) -> dict:
+        """Steps until the budget, a signal or ``max_nonfinite_steps`` in a row end the run; then ``finish``."""
+        p, tc, main = self.progress, self.cfg.train, self.world.is_main
+        t0 = time.perf_counter() - p.elapsed  # the budget counts every session of the run
+        self.clock = lambda: time.perf_counter() - t0
+        by_time = tc.max_time is not None  # the bar counts seconds under a time budget, steps otherwise
+        bar = tqdm(total=round(tc.max_time) if by_time else tc.max_steps, initial=round(p.elapsed) if by_time else p.step,
+                   unit="s" if by_time else "step", disable=self.quiet, dynamic_ncols=True, desc=self.cfg.method,
+                   mininterval=1.0)
+        window, last_val, val, streak, stopped_by = _Window(), -math.inf, {}, 0, "max_steps"
+        with StopRequests(self.quiet) as stop:
+            try:
+                while p.step < tc.max_steps:
+                    # Rank 0's clock and any rank's signal: every rank decides alike, at the same step.
+                    p.elapsed, signum = distributed.rank0_clock(self.clock(), stop.signum)
+                    if by_time and p.elapsed >= tc.max_time:
+                        stopped_by = "max_time"
+                        break
+                    if signum:
+                        stopped_by = NAMES.get(signum, "SIGTERM")
+                        break
+                    st = self.train_step()
+                    streak = 0 if st.finite else streak + 1
+                    if streak >= tc.max_nonfinite_steps:
                         stopped_by = "nonfinite"
                         break
+                    if st.finite:
+                        window.add(st.loss, st.n_samples, st.n_rays)
+                    if p.step % tc.log_every == 0 or p.step == 1:
+                        window = self._log_line(window, st, bar, val)
+                    if main and time.perf_counter() - last_val >= tc.val_every_seconds:
+                        val, last_val = self._validate(), time.perf_counter()
+                    if main and p.step % tc.checkpoint_every == 0:
+                        p.elapsed = self.clock()
+                        self.last_saved = _save_or_warn(self.checkpoint, self.last_saved, self.say) or self.last_saved
+                    if main and on_step is not None:
+                        on_step(p.step, self.model)
+                    bar.update(min(round(self.clock()), bar.total) - bar.n if by_time else 1)
+            except KeyboardInterrupt:  # SIGINT before the handlers were in place, or in a library caller's thread
+                stopped_by = "SIGINT"
+            finally:
+                bar.close()
+                summary, save_error = self.finish(stopped_by, val)
+        if save_error is not None:
+            raise save_error
+        self._report(stopped_by, streak, summary)
+        return summary
 
-                # Over every rank: the mean loss, the samples and rays of the whole (global) batch.
-                loss_value, loss_finite, n_samples, step_rays = distributed.global_step_stats(
-                    float(loss.detach()), loss_finite, int(out["samples_per_ray"].sum()), p.n_rays)
-                p.rays_seen += step_rays
-                if finite and loss_finite:
-                    window.add(loss_value, n_samples, step_rays)
-                # Keep the samples per step (per rank) near the target: this bounds time and memory per step.
-                ratio = tc.target_samples_per_step * world.world_size / max(n_samples, 1)
-                p.n_rays = int(min(max(p.n_rays * min(max(ratio, 0.5), 2.0), tc.min_rays), tc.max_rays))
+    def checkpoint(self) -> Path:
+        tc = self.cfg.train
+        state = {**model_state(self.model, self.box),
+                 "train_state": train_state.capture(self.progress, self.optimizer, self.model)}
+        return save_checkpoint(self.run_dir, state, self.progress.step, keep=tc.keep_checkpoints,
+                               keep_every=tc.keep_every)
 
-                # ---- logging, validation, checkpoints
-                if step % tc.log_every == 0 or step == 1:
-                    rec = {"step": step, "time": time.perf_counter() - t0, **window.record(),
-                           "lr": optimizer.param_groups[0]["lr"], "n_rays": p.n_rays,
-                           "skipped_steps": p.skipped_steps, **hook_stats}
-                    log.scalars(rec, step)
-                    log.line(rec)
-                    bar.set_postfix(step=step, psnr=f"{rec['psnr']:.2f}", spr=f"{rec['samples_per_ray']:.1f}",
-                                    rays_s=f"{rec['rays_per_s']:.0f}", val=f"{val.get('psnr', float('nan')):.2f}")
-                    window = _Window()
-                if main and time.perf_counter() - last_val >= tc.val_every_seconds:
-                    val = validator(model)
-                    last_val = time.perf_counter()
-                    log.scalars(val, step, prefix="val")
-                    log.line({"step": step, "time": last_val - t0, "val_psnr": val["psnr"],
-                              "val_samples_per_ray": val["samples_per_ray"]})
-                if main and step % tc.checkpoint_every == 0:
-                    p.elapsed = time.perf_counter() - t0
-                    last_saved = _save_or_warn(checkpoint, last_saved, say) or last_saved
-                if main and on_step is not None:
-                    on_step(step, model)
-                bar.update(min(round(time.perf_counter() - t0), bar.total) - bar.n if by_time else 1)
-        except KeyboardInterrupt:  # SIGINT before the handlers were in place, or in a library caller's thread
-            stopped_by = "SIGINT"
-        finally:
-            bar.close()
-            p.elapsed = time.perf_counter() - t0
-            interrupted = stopped_by in EXIT_CODES
-            save_error: Optional[TrainingError] = None
-            if main and p.step > 0 and stopped_by != "nonfinite" and (last_saved is None or not last_saved.name.endswith(
-                    f"{p.step:09d}.ckpt")):
-                try:
-                    last_saved = _save_or_warn(checkpoint, last_saved, say, final=True)
-                except TrainingError as e:
-                    save_error, stopped_by = e, "save_failed"
-            # A signal asks for a quick exit: the last validation is skipped (it can take seconds).
-            if main and p.step > 0 and not interrupted and stopped_by in ("max_steps", "max_time"):
-                val = validator(model)
-            summary = {"steps": p.step, "train_seconds": p.elapsed,
-                       "rays_per_second": p.rays_seen / max(p.elapsed, 1e-9),
-                       "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
-                       "device": str(device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
-                       "checkpoint": str(last_saved) if last_saved else None, "world_size": world.world_size}
-            log.line({"summary": summary})
-            if main:
-                write_json(run_dir / "train_summary.json", summary)
-            log.close()
-    if save_error is not None:
-        raise save_error
-    if stopped_by == "nonfinite":
-        raise TrainingError(f"{run_dir}: stopped at step {p.step} after {nonfinite_streak} non-finite losses or "
-                            f"gradients in a row; the last good checkpoint is "
-                            f"{last_saved.name if last_saved else 'none (no step was saved)'}")
-    if interrupted:
-        say(f"{stopped_by}: stopped at step {p.step}; saved {last_saved}. Continue with: "
-            f"ppo-nerf train --resume {run_dir}")
-    elif not quiet:
-        print(f"trained {p.step} steps in {p.elapsed:.1f} s; val PSNR {summary['final_val_psnr']:.2f} dB at "
-              f"{summary['final_val_samples_per_ray']:.1f} samples/ray; saved {last_saved}")
-    return summary
+    def _log_line(self, window: "_Window", st: StepStats, bar, val: dict) -> "_Window":
+        p = self.progress
+        rec = {"step": p.step, "time": self.clock(), **window.record(), "lr": self.optimizer.param_groups[0]["lr"],
+               "n_rays": p.n_rays, "skipped_steps": p.skipped_steps, **st.hooks}
+        self.log.scalars(rec, p.step)
+        self.log.line(rec)
+        bar.set_postfix(step=p.step, psnr=f"{rec['psnr']:.2f}", spr=f"{rec['samples_per_ray']:.1f}",
+                        rays_s=f"{rec['rays_per_s']:.0f}", val=f"{val.get('psnr', float('nan')):.2f}")
+        return _Window()
+
+    def _validate(self) -> dict:
+        val = self.validator(self.model)
+        self.log.scalars(val, self.progress.step, prefix="val")
+        self.log.line({"step": self.progress.step, "time": self.clock(), "val_psnr": val["psnr"],
+                       "val_samples_per_ray": val["samples_per_ray"]})
+        return val
+
+    def finish(self, stopped_by: str, val: dict) -> tuple[dict, Optional[TrainingError]]:
+        """The last checkpoint (unless the last step is saved already), the last validation (not after a
+        signal: it asks for a quick exit, and validation can take seconds) and the summary."""
+        p, main = self.progress, self.world.is_main
+        p.elapsed = self.clock()
+        save_error: Optional[TrainingError] = None
+        saved_now = self.last_saved is not None and self.last_saved.name.endswith(f"{p.step:09d}.ckpt")
+        if main and p.step > 0 and stopped_by != "nonfinite" and not saved_now:
+            try:
+                self.last_saved = _save_or_warn(self.checkpoint, self.last_saved, self.say, final=True)
+            except TrainingError as e:
+                save_error, stopped_by = e, "save_failed"
+        if main and p.step > 0 and stopped_by in ("max_steps", "max_time"):
+            val = self.validator(self.model)
+        summary = {"steps": p.step, "train_seconds": p.elapsed, "rays_per_second": p.rays_seen / max(p.elapsed, 1e-9),
+                   "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
+                   "device": str(self.device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
+                   "checkpoint": str(self.last_saved) if self.last_saved else None,
+                   "world_size": self.world.world_size}
+        self.log.line({"summary": summary})
+        if main:
+            write_json(self.run_dir / "train_summary.json", summary)
+        self.log.close()
+        return summary, save_error
+
+    def _report(self, stopped_by: str, streak: int, summary: dict) -> None:
+        p, saved = self.progress, self.last_saved
+        if stopped_by == "nonfinite":
+            raise TrainingError(f"{self.run_dir}: stopped at step {p.step} after {streak} non-finite losses or "
+                                f"gradients in a row; the last good checkpoint is "
+                                f"{saved.name if saved else 'none (no step was saved)'}")
+        if stopped_by in EXIT_CODES:
+            self.say(f"{stopped_by}: stopped at step {p.step}; saved {saved}. Continue with: "
+                     f"ppo-nerf train --resume {self.run_dir}")
+        elif not self.quiet:
+            print(f"trained {p.step} steps in {p.elapsed:.1f} s; val PSNR {summary['final_val_psnr']:.2f} dB at "
+                  f"{summary['final_val_samples_per_ray']:.1f} samples/ray; saved {saved}")
 
 
 def _gradients_finite(optimizer: torch.optim.Optimizer) -> bool:

@@ -33,7 +33,7 @@ from ppo_nerf.files import write_json
 from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run, resolve_device
 from ppo_nerf.samplers.base import Sampler
-from ppo_nerf.samplers.occupancy import OccupancyGridSampler
+from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
 from ppo_nerf.samplers.transmittance_rule import TransmittanceRuleSampler
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
@@ -73,27 +73,32 @@ def pareto_front(points: list[dict]) -> list[int]:
 
 
 def _with(obj, **cfg_changes):
-    """A shallow copy of a sampler with other config values: its buffers and networks are shared."""
+    """A shallow copy of a sampler with other config values: the grid and agent it reads are shared."""
     clone = copy.copy(obj)
     clone.cfg = dataclasses.replace(obj.cfg, **cfg_changes)
     return clone
 
 
-def variants(sampler: Sampler, sweep: SweepConfig) -> Iterator[tuple[str, dict, Sampler]]:
-    """(name, setting, sampler) for every point the run's sampler allows."""
+def variants(model: NGPModel, sweep: SweepConfig) -> Iterator[tuple[str, dict, Sampler]]:
+    """(name, setting, sampler) for every point the run's sampler allows, all over the run's grid (a
+    fresh, all-occupied one where the agent read none, as it was never refreshed)."""
+    sampler = model.sampler
     if isinstance(sampler, PPOSampler):
-        grid, ppo = sampler.grid, sampler
+        occ_cfg, ppo = sampler.cfg.occupancy, sampler
     elif isinstance(sampler, OccupancyGridSampler):
-        grid, ppo = sampler, None
+        occ_cfg, ppo = sampler.cfg, None
     else:
         raise PPONeRFError(f"samplers compares samplers over a hash-grid run's occupancy grid; this run's sampler "
                            f"is {type(sampler).__name__}")
-    yield "uniform", {"n_bins": grid.cfg.n_bins}, UniformSampler(UniformSamplerConfig(n_bins=grid.cfg.n_bins))
+    grid = model.grid if model.grid is not None else OccupancyGrid(occ_cfg, model.space).to(model.aabb.device)
+    n_bins = occ_cfg.n_bins
+    yield "uniform", {"n_bins": n_bins}, UniformSampler(UniformSamplerConfig(n_bins=n_bins))
     for et in sweep.early_terminations:
-        yield "occupancy", {"early_termination": et}, _with(grid, early_termination=et)
+        yield "occupancy", {"early_termination": et}, \
+            OccupancyGridSampler(dataclasses.replace(occ_cfg, early_termination=et), grid)
     for tau in sweep.rule_taus:
         for eps in sweep.rule_epsilons:
-            yield "rule", {"tau": tau, "epsilon": eps}, TransmittanceRuleSampler(grid, tau, eps, grid.cfg.n_bins)
+            yield "rule", {"tau": tau, "epsilon": eps}, TransmittanceRuleSampler(grid, tau, eps, n_bins)
     if ppo is None:
         return
     # threshold -1: every probability passes, so the mask is the gate (decidable intervals) alone
@@ -126,9 +131,9 @@ def compare_samplers(run_dir: Path, output: Path, data: Optional[str] = None, sp
     chunk = cfg.train.render_chunk
 
     points = []
-    todo = list(variants(model.sampler, sweep))
+    todo = list(variants(model, sweep))
     for k, (name, setting, sampler) in enumerate(todo, 1):
-        m = NGPModel(model.field, sampler.to(dev)).eval()
+        m = NGPModel(space, model.field, sampler.to(dev)).eval()
         render_view(m, dataset.cameras, 0, space, background, chunk=chunk)  # warm-up: allocation, kernel choice
         psnrs, ssims, spr, secs = [], [], [], []
         for i in range(n_views):

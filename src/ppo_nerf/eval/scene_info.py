@@ -18,17 +18,16 @@ from ppo_nerf.files import write_json
 
 def scene_info(data: SceneDataset) -> dict:
     cams = data.cameras
-    centre = 0.5 * (data.aabb[0] + data.aabb[1])
-    pos = cams.c2w[:, :3, 3] - centre  # (N, 3)
+    pos = cams.c2w[:, :3, 3] - data.centre  # (N, 3)
     dist = pos.norm(dim=-1)
     elevation = torch.rad2deg(torch.asin((pos[:, 2] / dist.clamp_min(1e-9)).clamp(-1, 1)))
-    focal = float(cams.fx.median())
+    focal = data.focal
     return {
         "width": cams.width,
         "height": cams.height,
         "focal": focal,
         "fov_x": 2.0 * math.atan(0.5 * cams.width / focal),
-        "camera_distance": float(dist.median()),
+        "camera_distance": data.camera_distance,
         "elevation_deg": float(elevation.median()),
         "aabb": data.aabb.tolist(),
         "first_c2w": cams.c2w[0].tolist(),

@@ -33,10 +33,10 @@ class NeRFField(nn.Module):
     """The original NeRF's field: positional encoding of the point, an 8x256 ReLU trunk with a skip
     connection, a density head, and a colour head that also reads the encoded view direction."""
 
-    def __init__(self, cfg: NeRFFieldConfig, aabb: torch.Tensor):
+    def __init__(self, cfg: NeRFFieldConfig, space: SceneSpace):
         super().__init__()
         self.cfg = cfg
-        self.register_buffer("aabb", aabb.clone().float())
+        self.space = space  # the model's (models.Model); bounded: an unbounded scene trains it in its box
         pos_dim = 3 * (1 + 2 * cfg.pos_freqs)
         dir_dim = 3 * (1 + 2 * cfg.dir_freqs)
         layers = []
@@ -52,16 +52,9 @@ class NeRFField(nn.Module):
         self.rgb_head = nn.Sequential(nn.Linear(cfg.width + dir_dim, cfg.width // 2), nn.ReLU(inplace=True),
                                       nn.Linear(cfg.width // 2, 3))
 
-    @property
-    def space(self) -> SceneSpace:
-        """The scene box (the original NeRF's field is bounded; an unbounded scene trains it in its box)."""
-        return SceneSpace(self.aabb)
-
     def _trunk(self, x: torch.Tensor) -> torch.Tensor:
-        # Normalise the box to [-1, 1]^3 so the encoding's frequencies mean the same on any scene.
-        centre = 0.5 * (self.aabb[0] + self.aabb[1])
-        half = 0.5 * (self.aabb[1] - self.aabb[0]).max()
-        enc = frequency_encode((x - centre) / half, self.cfg.pos_freqs)
+        # In units of the box, so the encoding's frequencies mean the same on any scene.
+        enc = frequency_encode(self.space.normalize(x), self.cfg.pos_freqs)
         h = enc
         for i, layer in enumerate(self.trunk):
             if i == self.cfg.skip_layer:

@@ -36,19 +36,13 @@ class NGPField(nn.Module):
     the scene box, a one-hidden-layer MLP to density (truncated exp) and 15 geometry features, and
     a two-hidden-layer MLP from those and the view direction's spherical harmonics to colour."""
 
-    def __init__(self, cfg: NGPFieldConfig, aabb: torch.Tensor, unbounded: bool = False):
+    def __init__(self, cfg: NGPFieldConfig, space: SceneSpace):
         super().__init__()
         self.cfg = cfg
-        self.register_buffer("aabb", aabb.clone().float())
-        self.unbounded = unbounded
+        self.space = space  # the model's (models.Model): the box, or all of space contracted
         self.encoding = HashGridEncoding(cfg.grid)
         self.density_mlp = mlp(self.encoding.out_dim, cfg.hidden_dim, 1, 1 + cfg.geo_feat_dim)
         self.color_mlp = mlp(cfg.sh_degree ** 2 + cfg.geo_feat_dim, cfg.hidden_dim, 2, 3)
-
-    @property
-    def space(self) -> SceneSpace:
-        """The scene's box and whether the space around it is contracted (space.py)."""
-        return SceneSpace(self.aabb, self.unbounded)
 
     def grid_parameters(self):
         return list(self.encoding.parameters())

@@ -18,16 +18,9 @@ from typing import Callable
 
 import torch
 
+from ppo_nerf.rendering import composite_dense, transmittance_dense
+
 RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (mse, s_ratio) -> reward
-
-
-def composite_dense(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, background: torch.Tensor
-                    ) -> torch.Tensor:
-    """Colour of masked intervals: alphas, mask (R, K), rgbs (R, K, 3), background (R, 3) -> (R, 3)."""
-    a = alphas * mask
-    trans = torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), 1.0 - a[:, :-1]], 1), 1)
-    w = trans * a
-    return (w[..., None] * rgbs).sum(1) + (1.0 - w.sum(1))[:, None] * background
 
 
 def flip_rewards(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, background: torch.Tensor,
@@ -42,7 +35,7 @@ def flip_rewards(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, b
     m = mask.to(alphas.dtype)
     a = alphas * m  # (R, K)
     one_minus = 1.0 - a
-    trans = torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), one_minus[:, :-1]], 1), 1)  # T_i (R, K)
+    trans = transmittance_dense(a)  # T_i (R, K)
     front = torch.cumsum(torch.cat([torch.zeros_like(rgbs[:, :1]), (trans * a)[:, :-1, None] * rgbs[:, :-1]], 1), 1)
     # back[:, i] = G_{i+1}: composite of the intervals after i, normalised by their transmittance.
     back = torch.empty_like(rgbs)
@@ -63,12 +56,12 @@ def flip_rewards(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, b
 
 def flip_rewards_reference(alphas, rgbs, mask, background, target, reward_fn, n_bins):
     """Brute force: re-composite every flipped mask (for tests)."""
-    reward = reward_fn(((composite_dense(alphas, rgbs, mask.float(), background) - target) ** 2).mean(-1),
+    reward = reward_fn(((composite_dense(alphas * mask, rgbs, background) - target) ** 2).mean(-1),
                        mask.float().sum(1) / n_bins)
     out = torch.empty_like(alphas)
     for i in range(alphas.shape[1]):
         m2 = mask.clone()
         m2[:, i] = ~m2[:, i]
-        c = composite_dense(alphas, rgbs, m2.float(), background)
+        c = composite_dense(alphas * m2, rgbs, background)
         out[:, i] = reward_fn(((c - target) ** 2).mean(-1), m2.float().sum(1) / n_bins)
     return reward, out

@@ -9,8 +9,9 @@ from typing import Optional
 import torch
 
 from ppo_nerf.rays import RayBundle, RaySamples
-from ppo_nerf.samplers.base import DensityFn, Sampler
-from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+from ppo_nerf.rendering import DensityFn
+from ppo_nerf.samplers.base import Sampler
+from ppo_nerf.samplers.bins import all_bins, uniform_bins
 
 
 @dataclass
@@ -50,8 +51,7 @@ class HierarchicalSampler(Sampler):
         self.cfg = cfg
 
     def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
-        starts, ends = uniform_bins(rays, self.cfg.n_coarse, self.training)
-        return pack_dense(starts, ends, torch.ones_like(starts, dtype=torch.bool))
+        return all_bins(*uniform_bins(rays, self.cfg.n_coarse, self.training))
 
     @torch.no_grad()
     def fine_samples(self, rays: RayBundle, coarse: RaySamples, coarse_weights: torch.Tensor) -> RaySamples:
@@ -70,7 +70,7 @@ class HierarchicalSampler(Sampler):
         mids = 0.5 * (t_all[:, 1:] + t_all[:, :-1])
         lo = torch.cat([rays.near[:, None], mids], -1)
         hi = torch.cat([mids, rays.far[:, None]], -1)
-        return pack_dense(lo, hi, torch.ones_like(lo, dtype=torch.bool))
+        return all_bins(lo, hi)
 
 
 def coarse_dense(samples: RaySamples, n_rays: int, k: int, name: str) -> torch.Tensor:

@@ -1,8 +1,13 @@
 """Instant-NGP occupancy grid sampling (Mueller et al. 2022, Sec. 4; nerfacc's OccGridEstimator).
 
-A 128^3 grid over the scene box (over all of space contracted, in an unbounded scene) holds an EMA of each cell's opacity; uniform intervals whose
-midpoints fall in empty cells are skipped, and a ray stops once its transmittance drops
-below 1e-4 (early ray termination).
+``OccupancyGrid`` is the estimator: a 128^3 grid over the scene box (over all of space contracted,
+in an unbounded scene) holding an EMA of each cell's opacity, refreshed from the field's density
+by the training loop (``update``). The model owns it; the samplers that read it (this one, the PPO
+agent's, the transmittance rule) hold a reference.
+
+``OccupancyGridSampler`` is Instant-NGP's sampler over it: uniform intervals whose midpoints fall
+in empty cells are skipped, and a ray stops once its transmittance drops below 1e-4 (early ray
+termination).
 """
 
 from __future__ import annotations
@@ -12,10 +17,13 @@ from typing import Optional
 
 import torch
 
+from torch import nn
+
 from ppo_nerf import collectives
 from ppo_nerf.rays import RayBundle, RaySamples
-from ppo_nerf.samplers.base import DensityFn, Sampler, terminate_early
-from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+from ppo_nerf.rendering import DensityFn, alpha_from_density, terminate_early
+from ppo_nerf.samplers.base import Sampler, hold
+from ppo_nerf.samplers.bins import pack_dense, uniform_bins
 from ppo_nerf.space import SceneSpace
 
 
@@ -42,34 +50,20 @@ class OccupancyGridConfig:
     """Points per density evaluation when updating the grid (bounds memory)."""
 
 
-class OccupancyGridSampler(Sampler):
-    """Instant-NGP's sampler: 192 uniform intervals per ray, minus those in empty grid cells, minus
-    those behind an opaque surface (early termination).
+class OccupancyGrid(nn.Module):
+    """A ``resolution``^3 EMA of opacity over the model's space (``space.to_unit``'s cube), and the
+    binary occupancy read from it. Everything starts occupied, so that the first steps see the whole
+    box."""
 
-    The grid is a 128^3 EMA of opacity over the scene box, refreshed from the field's density every
-    16 training steps (``update``); the PPO sampler keeps one too, for its gate, state and
-    exploration rays.
-    """
-
-    def __init__(self, cfg: OccupancyGridConfig, aabb: torch.Tensor, unbounded: bool = False):
+    def __init__(self, cfg: OccupancyGridConfig, space: SceneSpace):
         super().__init__()
         self.cfg = cfg
+        self.space = space  # the model's (models.Model), not a copy
+        # Typical interval length in the box: its diagonal over the number of bins.
+        self.step_size = space.diagonal / cfg.n_bins
         r = cfg.resolution
-        self.register_buffer("aabb", aabb.clone().float())
-        self.unbounded = unbounded
         self.register_buffer("occs", torch.zeros(r ** 3))  # (r^3,) EMA of opacity per cell
-        # Everything starts occupied so that the first steps see the whole box.
         self.register_buffer("binary", torch.ones(r ** 3, dtype=torch.bool))
-
-    @property
-    def space(self) -> SceneSpace:
-        """What the grid covers: the scene box, or all of space contracted into the cube (space.py)."""
-        return SceneSpace(self.aabb, self.unbounded)
-
-    @property
-    def step_size(self) -> float:
-        """Typical interval length in the box: its diagonal over the number of bins."""
-        return float((self.aabb[1] - self.aabb[0]).norm()) / self.cfg.n_bins
 
     def cell_index(self, x: torch.Tensor) -> torch.Tensor:
         """Flat cell index of world points (N, 3) -> (N,) long; points outside are clamped."""
@@ -88,13 +82,6 @@ class OccupancyGridSampler(Sampler):
         occupied = self.binary[cells].view_as(starts) & valid
         alpha = torch.where(valid, self.occs[cells].view_as(starts), torch.zeros_like(starts))
         return occupied, alpha
-
-    @torch.no_grad()
-    def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
-        starts, ends = uniform_bins(rays, self.cfg.n_bins, self.training)
-        pts = rays.midpoints(starts, ends)  # (R, K, 3)
-        keep = self.occupied(pts.reshape(-1, 3)).view_as(starts)
-        return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.cfg.early_termination)
 
     def _cell_centres_jittered(self, idx: torch.Tensor) -> torch.Tensor:
         r = self.cfg.resolution
@@ -125,16 +112,34 @@ class OccupancyGridSampler(Sampler):
         for i in range(0, len(idx), self.cfg.chunk):
             x = self._cell_centres_jittered(idx[i:i + self.cfg.chunk])
             # beyond an unbounded scene's box the intervals, like the cells, grow with the distance
-            step = self.step_size * self.space.stretch(x)
-            new[i:i + self.cfg.chunk] = 1.0 - torch.exp(-density_fn(x) * step)
+            new[i:i + self.cfg.chunk] = alpha_from_density(density_fn(x), self.step_size * self.space.stretch(x))
         self.occs.mul_(self.cfg.ema_decay)
         self.occs.scatter_reduce_(0, idx, new, reduce="amax")
         collectives.all_reduce_(self.occs, "max")
         thre = min(self.cfg.threshold, float(self.occs.mean()))
         self.binary.copy_(self.occs > thre)
 
-    def update(self, step: int, density_fn: Optional[DensityFn] = None, **kwargs) -> dict[str, float]:
-        if density_fn is None or step % self.cfg.update_every != 0:
+    def update(self, step: int, density_fn: DensityFn) -> dict[str, float]:
+        """The training loop's call after each optimiser step: a refresh every ``update_every`` steps
+        (every cell during the warm-up); returns what to log."""
+        if step % self.cfg.update_every != 0:
             return {}
         self.refresh(density_fn, all_cells=step < self.cfg.warmup_steps)
         return {"sampler/occupied_fraction": float(self.binary.float().mean())}
+
+
+class OccupancyGridSampler(Sampler):
+    """Instant-NGP's sampler: 192 uniform intervals per ray, minus those in empty grid cells, minus
+    those behind an opaque surface (early termination). The grid is the model's (``OccupancyGrid``).
+    """
+
+    def __init__(self, cfg: OccupancyGridConfig, grid: OccupancyGrid):
+        super().__init__()
+        self.cfg = cfg
+        hold(self, "grid", grid)
+
+    @torch.no_grad()
+    def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
+        starts, ends = uniform_bins(rays, self.cfg.n_bins, self.training)
+        keep, _ = self.grid.along(rays, starts, ends)
+        return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.cfg.early_termination)

@@ -13,9 +13,10 @@ from typing import Optional
 import torch
 
 from ppo_nerf.rays import RayBundle, RaySamples
-from ppo_nerf.samplers.base import DensityFn, Sampler, terminate_early
-from ppo_nerf.samplers.occupancy import OccupancyGridSampler
-from ppo_nerf.samplers.uniform import pack_dense, uniform_bins
+from ppo_nerf.rendering import DensityFn, terminate_early, transmittance_dense
+from ppo_nerf.samplers.base import Sampler, hold
+from ppo_nerf.samplers.bins import pack_dense, uniform_bins
+from ppo_nerf.samplers.occupancy import OccupancyGrid
 
 
 def rule_mask(alpha: torch.Tensor, occupied: torch.Tensor, tau: float, epsilon: float) -> torch.Tensor:
@@ -23,19 +24,18 @@ def rule_mask(alpha: torch.Tensor, occupied: torch.Tensor, tau: float, epsilon: 
     front of them is above ``epsilon`` (``alpha`` (R, K) in [0, 1])."""
     dense = occupied & (alpha > tau)
     a = torch.where(dense, alpha, torch.zeros_like(alpha)).clamp(0.0, 1.0)
-    trans = torch.cumprod(1.0 - a, dim=1)
-    trans = torch.cat([torch.ones_like(trans[:, :1]), trans[:, :-1]], dim=1)  # exclusive: in front of i
-    return dense & (trans > epsilon)
+    return dense & (transmittance_dense(a) > epsilon)
 
 
 class TransmittanceRuleSampler(Sampler):
     """The rule over a trained run's grid (shared, not copied): 192 uniform intervals, the grid's EMA
     opacity at each midpoint, ``rule_mask``, then optional early termination on the field's density."""
 
-    def __init__(self, grid: OccupancyGridSampler, tau: float, epsilon: float, n_bins: int = 192,
+    def __init__(self, grid: OccupancyGrid, tau: float, epsilon: float, n_bins: int = 192,
                  early_termination: float = 0.0):
         super().__init__()
-        self.grid, self.tau, self.epsilon = grid, tau, epsilon
+        hold(self, "grid", grid)
+        self.tau, self.epsilon = tau, epsilon
         self.n_bins, self.early_termination = n_bins, early_termination
 
     @torch.no_grad()

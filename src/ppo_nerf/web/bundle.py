@@ -22,10 +22,12 @@ from ppo_nerf.encodings.hash_grid import HashGridConfig
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.fields.ngp import NGPField, NGPFieldConfig
 from ppo_nerf.models import NGPModel
-from ppo_nerf.samplers.occupancy import OccupancyGridConfig, OccupancyGridSampler
-from ppo_nerf.samplers.ppo import PPOSampler, PPOSamplerConfig
+from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridConfig, OccupancyGridSampler
+from ppo_nerf.samplers.ppo import PPOSampler
+from ppo_nerf.samplers.ppo_agent import PPOAgent
+from ppo_nerf.samplers.ppo_config import PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
-from ppo_nerf.space import FAR_PLANE
+from ppo_nerf.space import FAR_PLANE, SceneSpace
 
 from .export import FORMAT, FORMAT_VERSION
 from .quantize import SCHEME, dequantize
@@ -159,7 +161,7 @@ def _load_linear(seq: torch.nn.Sequential, names: list[str], tensors: dict) -> N
         _copy(lin.bias, _f32(tensors[f"{name}.bias"]), f"{name}.bias")
 
 
-def _load_grid(grid: OccupancyGridSampler, occ: dict, tensors: dict) -> None:
+def _load_grid(grid: OccupancyGrid, occ: dict, tensors: dict) -> None:
     n = occ["resolution"] ** 3
     bits = np.unpackbits(tensors[occ["occupied"]], bitorder="little")[:n].astype(bool)
     _copy(grid.binary, torch.from_numpy(bits), occ["occupied"])
@@ -180,7 +182,7 @@ def _unbounded(manifest: dict) -> bool:
     return value
 
 
-def build_field(manifest: dict, tensors: dict) -> NGPField:
+def build_field(manifest: dict, tensors: dict, space: SceneSpace) -> NGPField:
     f = manifest["field"]
     g = f["grid"]
     # the layout loops over the levels: their number is bounded by the table's rows (one at least each)
@@ -191,7 +193,7 @@ def build_field(manifest: dict, tensors: dict) -> NGPField:
                               max_resolution=g["max_resolution"])
     cfg = NGPFieldConfig(grid=grid_cfg, hidden_dim=f["hidden_dim"], geo_feat_dim=f["geo_feat_dim"],
                          sh_degree=f["sh_degree"], density_bias=f["density_bias"])
-    field = NGPField(cfg, torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32), _unbounded(manifest))
+    field = NGPField(cfg, space)
     with torch.no_grad():
         _copy(field.encoding.params, _f32(tensors[g["table"]]), g["table"])
         _load_linear(field.density_mlp, f["density_mlp"], tensors)
@@ -199,21 +201,24 @@ def build_field(manifest: dict, tensors: dict) -> NGPField:
     return field
 
 
-def build_sampler(manifest: dict, tensors: dict, mode: str):
+def build_model(manifest: dict, tensors: dict, mode: str) -> NGPModel:
+    """The bundle's field with the sampler of ``mode``, over the bundle's scene box."""
     s = manifest["sampler"]
     if mode not in s["modes"]:
         raise BundleError(f"sampler {mode!r} is not in this bundle (it has {', '.join(s['modes'])})")
-    aabb = torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32)
+    # on the CPU even in the meta dry run: the space gives plain numbers (step sizes, the half-size)
+    space = SceneSpace(torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32, device="cpu"), _unbounded(manifest))
+    field = build_field(manifest, tensors, space)
     n_bins, et = s["n_bins"], s["early_termination"]
     if mode == "uniform":
-        return UniformSampler(UniformSamplerConfig(n_bins=n_bins, stratified=False))
+        return NGPModel(space, field, UniformSampler(UniformSamplerConfig(n_bins=n_bins, stratified=False)))
     occ = s["occupancy"]
     occ_cfg = OccupancyGridConfig(resolution=occ["resolution"], n_bins=n_bins, early_termination=et)
+    grid = OccupancyGrid(occ_cfg, space)
     with torch.no_grad():
+        _load_grid(grid, occ, tensors)
         if mode == "occupancy":
-            grid = OccupancyGridSampler(occ_cfg, aabb, _unbounded(manifest))
-            _load_grid(grid, occ, tensors)
-            return grid
+            return NGPModel(space, field, OccupancyGridSampler(occ_cfg, grid), grid=grid)
         p = s["ppo"]
         if not (_is_count(p["hidden_layers"]) and p["hidden_layers"] < len(p["policy"])):  # mlp() loops over them
             raise BundleError(f"sampler.ppo.hidden_layers {p['hidden_layers']!r} does not match the policy's "
@@ -222,10 +227,9 @@ def build_sampler(manifest: dict, tensors: dict, mode: str):
                                occupancy_state=p["occupancy_state"], occupancy_gate=p["occupancy_gate"],
                                hidden_dim=p["hidden_dim"], hidden_layers=p["hidden_layers"], threshold=p["threshold"],
                                early_termination=et, occupancy=occ_cfg)
-        sampler = PPOSampler(cfg, aabb, _unbounded(manifest))
-        _load_grid(sampler.grid, occ, tensors)
-        _load_linear(sampler.actor, p["policy"], tensors)
-    return sampler
+        agent = PPOAgent(cfg, space)
+        _load_linear(agent.actor, p["policy"], tensors)
+    return NGPModel(space, field, PPOSampler(cfg, agent, grid), grid=grid, agent=agent)
 
 
 def load_bundle(bundle: Path, mode: Optional[str] = None, device: torch.device = torch.device("cpu"),
@@ -241,8 +245,8 @@ def load_bundle(bundle: Path, mode: Optional[str] = None, device: torch.device =
             # A dry run on the meta device first: every size the manifest gives is checked against the
             # tensors (_copy) before memory is allocated, so a corrupt manifest cannot ask for terabytes.
             with torch.device("meta"):
-                NGPModel(build_field(manifest, tensors), build_sampler(manifest, tensors, mode))
-            model = NGPModel(build_field(manifest, tensors), build_sampler(manifest, tensors, mode))
+                build_model(manifest, tensors, mode)
+            model = build_model(manifest, tensors, mode)
         except BundleError as e:  # the builders' (a layer count, a mode not in the bundle) name no file
             raise BundleError(f"{where}: {e}") from None
     except BundleError:

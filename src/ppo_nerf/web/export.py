@@ -32,7 +32,7 @@ from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.files import atomic_write_bytes
 from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.samplers.occupancy import OccupancyGridSampler
+from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
 from ppo_nerf.space import FAR_PLANE
 
@@ -130,7 +130,7 @@ def quantize_unit(x: torch.Tensor) -> np.ndarray:
     return torch.round(x.detach().cpu().float().clamp(0.0, 1.0) * 255.0).to(torch.uint8).numpy()
 
 
-def _grid_entry(grid: OccupancyGridSampler, w: _Writer, with_alpha: bool) -> dict:
+def _grid_entry(grid: OccupancyGrid, w: _Writer, with_alpha: bool) -> dict:
     w.add("grid.occupied", pack_bits(grid.binary))
     if with_alpha:
         w.add("grid.alpha", quantize_unit(grid.occs))
@@ -177,24 +177,26 @@ def build_bundle_tensors(model: NGPModel, early_termination: float,
     if isinstance(sampler, PPOSampler):
         c = sampler.cfg
         sampler_section["kind"] = "ppo"
-        # a grid the agent never refreshed (the paper's state, no gate) is no occupancy grid to compare with
-        sampler_section["modes"] = ["ppo", "occupancy", "uniform"] if sampler.uses_grid else ["ppo", "uniform"]
-        sampler_section["occupancy"] = _grid_entry(sampler.grid, w, with_alpha=c.occupancy_state == "alpha")
+        # a grid the agent never read (the paper's state, no gate) is no occupancy grid to compare with;
+        # the bundle carries an all-occupied one, as the viewer's policy pass reads a grid
+        sampler_section["modes"] = ["ppo", "occupancy", "uniform"] if c.uses_grid else ["ppo", "uniform"]
+        grid = model.grid if model.grid is not None else OccupancyGrid(c.occupancy, model.space)
+        sampler_section["occupancy"] = _grid_entry(grid, w, with_alpha=c.occupancy_state == "alpha")
         sampler_section["ppo"] = {
             "pos_freqs": c.pos_freqs, "dir_freqs": c.dir_freqs, "occupancy_state": c.occupancy_state,
             "occupancy_gate": c.occupancy_gate, "threshold": c.threshold, "hidden_dim": c.hidden_dim,
-            "hidden_layers": c.hidden_layers, "state_dim": sampler.state_dim,
-            "policy": _linear_layers(sampler.actor, "policy", w),
+            "hidden_layers": c.hidden_layers, "state_dim": model.agent.state_dim,
+            "policy": _linear_layers(model.agent.actor, "policy", w),
             "state": "[Fourier((origin - centre) / half_extent, pos_freqs), Fourier(direction, dir_freqs), "
                      "grid alpha or bits at the n_bins midpoints]; Fourier(x, L) = [x, sin(2^k pi x), "
                      "cos(2^k pi x) for k < L]",
-            "centre": (0.5 * (sampler.aabb[0] + sampler.aabb[1])).tolist(),
-            "half_extent": float(0.5 * (sampler.aabb[1] - sampler.aabb[0]).max()),
+            "centre": model.space.centre.tolist(),
+            "half_extent": float(model.space.half),
         }
     elif isinstance(sampler, OccupancyGridSampler):
         sampler_section["kind"] = "occupancy"
         sampler_section["modes"] = ["occupancy", "uniform"]
-        sampler_section["occupancy"] = _grid_entry(sampler, w, with_alpha=False)
+        sampler_section["occupancy"] = _grid_entry(model.grid, w, with_alpha=False)
     else:
         sampler_section["kind"] = "uniform"
         sampler_section["modes"] = ["uniform"]
@@ -218,14 +220,13 @@ def _scene_section(model: NGPModel, background) -> dict:
     return section
 
 
-def _camera_section(info: dict) -> dict:
-    aabb = torch.tensor(info["aabb"])
+def _camera_section(info: dict, target: list[float]) -> dict:
     return {
         "c2w": [v for row in info["first_c2w"] for v in row],
         "width": int(info["width"]), "height": int(info["height"]), "fov_x": float(info["fov_x"]),
         "focal": float(info["focal"]), "convention": "camera-to-world, row-major, OpenGL: +x right, +y up, "
                                                       "looks down -z; pixel centres at (x + 0.5, y + 0.5)",
-        "target": (0.5 * (aabb[0] + aabb[1])).tolist(), "up": [0.0, 0.0, 1.0],
+        "target": target, "up": [0.0, 0.0, 1.0],
         "distance": float(info["camera_distance"]),
     }
 
@@ -296,7 +297,7 @@ def export_model(model: NGPModel, info: dict, background, output: Path, step: in
         "format": FORMAT, "format_version": FORMAT_VERSION, "created_by": f"ppo-nerf {__version__}",
         "precision": precision, "source": {**source, "step": int(step)}, "live": bool(live),
         "scene": _scene_section(model, background),
-        "camera": _camera_section(info), "field": field_section, "sampler": sampler_section,
+        "camera": _camera_section(info, model.space.centre.tolist()), "field": field_section, "sampler": sampler_section,
         "tensors": writer.tensors,
         "weights": {"file": "weights.bin", "bytes": len(blob), "sha256": digest},
     }
