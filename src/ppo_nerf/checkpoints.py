@@ -5,16 +5,22 @@
                                               and for resuming the training state
     RUN/checkpoints/step-000001000.ckpt.json  the sidecar: format version, step, bytes, SHA-256
 
-A checkpoint is written before its sidecar, both atomically, so a sidecar always describes a
-complete file; a checkpoint whose bytes do not match its sidecar is corrupt (truncated by a full
-disk, damaged by a copy). Checkpoints from before sidecars existed (format 1) load unverified.
+A checkpoint is streamed to a hidden temporary (``.step-000001000.ckpt.tmp``) and hashed as it
+goes; its sidecar is written next, and the temporary is renamed into place last. So a checkpoint
+in place always has its sidecar, and a SIGKILL at any moment (the out-of-memory killer, a power
+cut) leaves the checkpoints before as they were, plus at most a temporary and a sidecar with no
+checkpoint: neither is ever read, and the next save removes both. A checkpoint whose bytes do not
+match its sidecar is corrupt (truncated by a full disk, damaged by a copy). Checkpoints from before
+sidecars existed (format 1) load unverified.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Optional
@@ -26,6 +32,10 @@ from ppo_nerf.files import atomic_write, write_json
 
 FORMAT_VERSION = 2
 """2: sidecar with SHA-256, optional training state; 1: the model alone, no sidecar."""
+
+PAUSE_ENV = "PPO_NERF_TEST_CHECKPOINT_PAUSE"
+"""Tests only: seconds a save waits with its bytes and sidecar written but before the rename, so
+that a test's SIGKILL lands in the middle of a checkpoint write for certain."""
 
 
 def checkpoint_path(run_dir: Path, step: int) -> Path:
@@ -42,6 +52,27 @@ def list_checkpoints(run_dir: Path) -> list[Path]:
     if not d.is_dir():
         return []
     return sorted(p for p in d.glob("step-*.ckpt") if re.fullmatch(r"step-\d+\.ckpt", p.name))
+
+
+def unfinished_writes(run_dir: Path) -> list[Path]:
+    """Temporaries of checkpoint writes that never finished (a SIGKILL, a second signal)."""
+    return sorted((Path(run_dir) / "checkpoints").glob(".step-*.tmp"))
+
+
+class _HashingWriter:
+    """A file wrapper that hashes and counts what torch.save writes through it: the sidecar then
+    needs no second read of the file (half of a checkpoint's cost at 200 MB)."""
+
+    def __init__(self, f):
+        self.f, self.h, self.n = f, hashlib.sha256(), 0
+
+    def write(self, data) -> int:
+        self.h.update(data)
+        self.n += memoryview(data).nbytes
+        return self.f.write(data)
+
+    def flush(self) -> None:
+        self.f.flush()
 
 
 def _sha256(path: Path) -> tuple[str, int]:
@@ -78,20 +109,30 @@ def save_checkpoint(run_dir: Path, state: dict, step: int, keep: int = 2, keep_e
     path = checkpoint_path(run_dir, step)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format_version": FORMAT_VERSION, "step": int(step), **state}
-    atomic_write(path, lambda f: torch.save(payload, f))
-    digest, size = _sha256(path)
-    write_json(sidecar_path(path), {"format_version": FORMAT_VERSION, "step": int(step), "bytes": size,
-                                    "sha256": digest, "resumable": "train_state" in state,
-                                    "written_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+
+    def write(f) -> None:
+        out = _HashingWriter(f)
+        torch.save(payload, out)
+        # The sidecar before the rename: a checkpoint in place is never without one.
+        write_json(sidecar_path(path), {"format_version": FORMAT_VERSION, "step": int(step), "bytes": out.n,
+                                        "sha256": out.h.hexdigest(), "resumable": "train_state" in state,
+                                        "written_at": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+        time.sleep(float(os.environ.get(PAUSE_ENV) or 0))
+
+    atomic_write(path, write)
     prune(run_dir, keep, keep_every)
     return path
 
 
 def prune(run_dir: Path, keep: int, keep_every: int = 0) -> None:
     """Deletes all but the newest ``keep`` checkpoints (and their sidecars), except pinned steps."""
-    # Temporaries of writes that never finished (a second signal exits without cleaning up).
-    for stale in (Path(run_dir) / "checkpoints").glob(".step-*.tmp"):
+    # Writes that never finished (a SIGKILL, a second signal): the temporary, and a sidecar whose
+    # checkpoint never arrived.
+    for stale in unfinished_writes(run_dir):
         stale.unlink(missing_ok=True)
+    for side in (Path(run_dir) / "checkpoints").glob("step-*.ckpt.json"):
+        if not side.with_suffix("").is_file():
+            side.unlink(missing_ok=True)
     if keep <= 0:
         return
     for old in list_checkpoints(run_dir)[:-keep]:
@@ -138,6 +179,8 @@ def latest_good_checkpoint(run_dir: Path, warn: Callable[[str], None] = print,
     ckpts = list_checkpoints(run_dir)
     if not ckpts:
         raise CheckpointError(f"{Path(run_dir) / 'checkpoints'}: no checkpoint found")
+    for tmp in unfinished_writes(run_dir):
+        warn(f"{tmp}: an unfinished checkpoint write (stopped while writing); not used")
     problems = []
     for path in reversed(ckpts):
         try:

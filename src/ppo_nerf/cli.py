@@ -35,6 +35,13 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _nonnegative_float(text: str) -> float:
+    v = float(text)
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    return v
+
+
 def _add_server_args(s: argparse.ArgumentParser) -> None:
     s.add_argument("--host", default="127.0.0.1", help="address the viewer server binds (default: loopback only)")
     s.add_argument("--port", type=int, default=7007, help="port of the viewer server")
@@ -86,6 +93,8 @@ def make_parser() -> argparse.ArgumentParser:
                    help="stop after this many seconds of training (in all), then save")
     s.add_argument("--keep-every", type=_positive_int, default=None, metavar="N",
                    help="keep the checkpoints of every N-th step besides the last two")
+    s.add_argument("--checkpoint-seconds", type=_nonnegative_float, default=None, metavar="S",
+                   help="a checkpoint every S seconds of training besides every 2000 steps (default 60; 0: off)")
     s.add_argument("--device", default="auto", help=device_help)
     s.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     s.add_argument("--log2-hashmap-size", type=int, choices=range(12, 25), default=None, metavar="12..24",

@@ -43,6 +43,8 @@ def _set_budget(cfg, args) -> None:
         cfg.train.max_time = args.max_time
     if args.keep_every is not None:
         cfg.train.keep_every = args.keep_every
+    if args.checkpoint_seconds is not None:
+        cfg.train.checkpoint_seconds = args.checkpoint_seconds
 
 
 def build_train_config(args):

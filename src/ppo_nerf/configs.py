@@ -91,7 +91,9 @@ class TrainConfig:
     val_every_seconds: float = 30.0
     """Wall-clock seconds between renders of one validation view (PSNR against time)."""
     checkpoint_every: int = 2000
-    """Steps between checkpoints (the final step is always saved)."""
+    """Steps between checkpoints (0: none by step; the final step is always saved)."""
+    checkpoint_seconds: float = 60.0
+    """Seconds of training between checkpoints as well (0: none by time): what a SIGKILL can lose."""
     keep_checkpoints: int = 2
     """Older checkpoints beyond this many are deleted."""
     keep_every: int = 0

@@ -27,6 +27,8 @@ class Progress:
     """Rays trained on so far."""
     skipped_steps: int = 0
     """Steps whose update was skipped for a non-finite loss or gradient, in all."""
+    checkpoint_seconds: float = 0.0
+    """Seconds of ``elapsed`` spent writing checkpoints (the final one of each session aside)."""
 
 
 def rng_state() -> dict:

@@ -25,12 +25,13 @@ from typing import Callable, Optional
 import torch
 from tqdm.auto import tqdm
 
-from ppo_nerf.checkpoints import latest_good_checkpoint, save_checkpoint
+from ppo_nerf.checkpoints import save_checkpoint
 from ppo_nerf.configs import RunConfig
 from ppo_nerf.data.dataset import SceneDataset, load_dataset
 from ppo_nerf.data.images import composite
 from ppo_nerf.engine import distributed
 from ppo_nerf.engine import state as train_state
+from ppo_nerf.engine.checkpointer import Checkpointer, resume_point
 from ppo_nerf.engine.optim import budget_progress, lr_scale, make_optimizer, set_lr
 from ppo_nerf.engine.pixels import PixelSampler
 from ppo_nerf.engine.preflight import check_output_folder, checkpoint_bytes
@@ -94,8 +95,10 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
     space = model.space
     optimizer = make_optimizer(model, tc)
     progress = train_state.Progress(n_rays=tc.initial_rays)
+    found = resume_point(run_dir, say) if resume else None
+    resume = found is not None  # a run killed before its first checkpoint starts over
     if resume:
-        path, ckpt = latest_good_checkpoint(run_dir, warn=say, require="train_state")
+        path, ckpt = found
         model.load_state_dict(restore_model(cfg, ckpt, path).state_dict())
         progress = train_state.restore(ckpt["train_state"], optimizer, model)
         say(f"resuming {run_dir} from {path.name} (step {progress.step}, {progress.elapsed:.0f} s trained)")
@@ -121,6 +124,7 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
         return save_checkpoint(run_dir, state, progress.step, keep=tc.keep_checkpoints, keep_every=tc.keep_every)
 
     p = progress
+    saver = Checkpointer(tc, p, log)
     t0 = time.perf_counter() - p.elapsed  # the budget counts every session of the run
     last_val = -math.inf
     val = {}
@@ -208,9 +212,9 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
                     log.scalars(val, step, prefix="val")
                     log.line({"step": step, "time": last_val - t0, "val_psnr": val["psnr"],
                               "val_samples_per_ray": val["samples_per_ray"]})
-                if main and step % tc.checkpoint_every == 0:
+                if main and saver.due(step, time.perf_counter() - t0):
                     p.elapsed = time.perf_counter() - t0
-                    last_saved = _save_or_warn(checkpoint, last_saved, say) or last_saved
+                    last_saved = _save_or_warn(saver.timed(checkpoint), last_saved, say) or last_saved
                 if main and on_step is not None:
                     on_step(step, model)
                 bar.update(min(round(time.perf_counter() - t0), bar.total) - bar.n if by_time else 1)
@@ -224,7 +228,7 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
             if main and p.step > 0 and stopped_by != "nonfinite" and (last_saved is None or not last_saved.name.endswith(
                     f"{p.step:09d}.ckpt")):
                 try:
-                    last_saved = _save_or_warn(checkpoint, last_saved, say, final=True)
+                    last_saved = _save_or_warn(saver.timed(checkpoint, final=True), last_saved, say, final=True)
                 except TrainingError as e:
                     save_error, stopped_by = e, "save_failed"
             # A signal asks for a quick exit: the last validation is skipped (it can take seconds).
@@ -234,7 +238,8 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
                        "rays_per_second": p.rays_seen / max(p.elapsed, 1e-9),
                        "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
                        "device": str(device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
-                       "checkpoint": str(last_saved) if last_saved else None, "world_size": world.world_size}
+                       "checkpoint": str(last_saved) if last_saved else None, "world_size": world.world_size,
+                       **saver.summary()}
             log.line({"summary": summary})
             if main:
                 write_json(run_dir / "train_summary.json", summary)
@@ -250,7 +255,8 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
             f"ppo-nerf train --resume {run_dir}")
     elif not quiet:
         print(f"trained {p.step} steps in {p.elapsed:.1f} s; val PSNR {summary['final_val_psnr']:.2f} dB at "
-              f"{summary['final_val_samples_per_ray']:.1f} samples/ray; saved {last_saved}")
+              f"{summary['final_val_samples_per_ray']:.1f} samples/ray; saved {last_saved} (checkpoints took "
+              f"{summary['checkpoint_seconds']:.1f} s, {100 * summary['checkpoint_share']:.1f} % of the training)")
     return summary
 
 
