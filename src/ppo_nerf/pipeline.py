@@ -148,7 +148,7 @@ def upgrade_state_dict(state: dict, model: Model) -> dict:
     not keep (one the agent never read, hence never refreshed) left out."""
     out = {}
     for key, value in state.items():
-        if key.endswith("aabb") and key.count(".") == 1:
+        if key.rpartition(".")[2] == "aabb":  # the model's own box is not in its state dict
             continue
         for old, new in _RENAMED:
             if key.startswith(old):

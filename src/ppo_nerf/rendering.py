@@ -24,9 +24,14 @@ from ppo_nerf.rays import RayBundle, RaySamples
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # world positions (N, 3) -> sigma (N,)
 
 
+def alpha_from_optical_depth(sigma_delta: torch.Tensor) -> torch.Tensor:
+    """Opacity of an interval of optical depth sigma * delta: 1 - exp(-sigma * delta)."""
+    return 1.0 - torch.exp(-sigma_delta)
+
+
 def alpha_from_density(sigma: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     """Opacity of an interval of length ``delta`` at density ``sigma``: 1 - exp(-sigma * delta)."""
-    return 1.0 - torch.exp(-sigma * delta)
+    return alpha_from_optical_depth(sigma * delta)
 
 
 # ---------------------------------------------------------------- packed samples
@@ -58,9 +63,9 @@ def render_weights(samples: RaySamples, sigmas: torch.Tensor) -> tuple[torch.Ten
 
     sigmas: (S,). Returns weights (S,), transmittance before each sample T_i (S,), alphas (S,).
     """
-    delta = samples.t_ends - samples.t_starts
-    transmittance = torch.exp(-exclusive_segment_cumsum(sigmas * delta, samples.ray_indices, samples.n_rays))
-    alphas = alpha_from_density(sigmas, delta)
+    sigma_delta = sigmas * (samples.t_ends - samples.t_starts)  # (S,), one product for both terms
+    transmittance = torch.exp(-exclusive_segment_cumsum(sigma_delta, samples.ray_indices, samples.n_rays))
+    alphas = alpha_from_optical_depth(sigma_delta)
     return transmittance * alphas, transmittance, alphas
 
 

@@ -29,12 +29,13 @@ from typing import Callable, Optional
 import torch
 from tqdm.auto import tqdm
 
-from ppo_nerf.checkpoints import latest_good_checkpoint, save_checkpoint
+from ppo_nerf.checkpoints import save_checkpoint
 from ppo_nerf.configs import RunConfig
 from ppo_nerf.data.dataset import load_dataset
 from ppo_nerf.data.images import composite
 from ppo_nerf.engine import distributed
 from ppo_nerf.engine import state as train_state
+from ppo_nerf.engine.checkpointer import Checkpointer, resume_point
 from ppo_nerf.engine.optim import budget_progress, lr_scale, make_optimizer, set_lr
 from ppo_nerf.engine.pixels import PixelSampler
 from ppo_nerf.engine.preflight import check_output_folder, checkpoint_bytes
@@ -94,8 +95,10 @@ class Trainer:
         self.optimizer = make_optimizer(model, cfg.train)
         self.progress = train_state.Progress(n_rays=cfg.train.initial_rays)
         self.last_saved: Optional[Path] = None
+        found = resume_point(run_dir, self.say) if resume else None
+        self.resume = resume = found is not None  # a run killed before its first checkpoint starts over
         if resume:
-            path, ckpt = latest_good_checkpoint(run_dir, warn=self.say, require="train_state")
+            path, ckpt = found
             model.load_state_dict(restore_model(cfg, ckpt, path).state_dict())
             self.progress = train_state.restore(ckpt["train_state"], self.optimizer, model)
             self.last_saved = path
@@ -119,6 +122,7 @@ class Trainer:
         self.validator = Validator(val_data, model.space, device, self.eval_bg.cpu(),
                                    chunk=cfg.train.render_chunk) if world.is_main else None
         self.log = RunLog(run_dir) if world.is_main else NullLog()
+        self.saver = Checkpointer(cfg.train, self.progress, self.log)
 
     def train_step(self) -> StepStats:
         """One optimisation step: learning rate, rays, render, loss, backward, Adam, then the grid's
@@ -189,9 +193,10 @@ class Trainer:
                         window = self._log_line(window, st, bar, val)
                     if main and time.perf_counter() - last_val >= tc.val_every_seconds:
                         val, last_val = self._validate(), time.perf_counter()
-                    if main and p.step % tc.checkpoint_every == 0:
+                    if main and self.saver.due(p.step, self.clock()):
                         p.elapsed = self.clock()
-                        self.last_saved = _save_or_warn(self.checkpoint, self.last_saved, self.say) or self.last_saved
+                        self.last_saved = _save_or_warn(self.saver.timed(self.checkpoint), self.last_saved,
+                                                        self.say) or self.last_saved
                     if main and on_step is not None:
                         on_step(p.step, self.model)
                     bar.update(min(round(self.clock()), bar.total) - bar.n if by_time else 1)
@@ -238,7 +243,8 @@ class Trainer:
         saved_now = self.last_saved is not None and self.last_saved.name.endswith(f"{p.step:09d}.ckpt")
         if main and p.step > 0 and stopped_by != "nonfinite" and not saved_now:
             try:
-                self.last_saved = _save_or_warn(self.checkpoint, self.last_saved, self.say, final=True)
+                self.last_saved = _save_or_warn(self.saver.timed(self.checkpoint, final=True), self.last_saved,
+                                                self.say, final=True)
             except TrainingError as e:
                 save_error, stopped_by = e, "save_failed"
         if main and p.step > 0 and stopped_by in ("max_steps", "max_time"):
@@ -247,7 +253,7 @@ class Trainer:
                    "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
                    "device": str(self.device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
                    "checkpoint": str(self.last_saved) if self.last_saved else None,
-                   "world_size": self.world.world_size}
+                   "world_size": self.world.world_size, **self.saver.summary()}
         self.log.line({"summary": summary})
         if main:
             write_json(self.run_dir / "train_summary.json", summary)
@@ -265,7 +271,8 @@ class Trainer:
                      f"ppo-nerf train --resume {self.run_dir}")
         elif not self.quiet:
             print(f"trained {p.step} steps in {p.elapsed:.1f} s; val PSNR {summary['final_val_psnr']:.2f} dB at "
-                  f"{summary['final_val_samples_per_ray']:.1f} samples/ray; saved {saved}")
+                  f"{summary['final_val_samples_per_ray']:.1f} samples/ray; saved {saved} (checkpoints took "
+                  f"{summary['checkpoint_seconds']:.1f} s, {100 * summary['checkpoint_share']:.1f} % of the training)")
 
 
 def _gradients_finite(optimizer: torch.optim.Optimizer) -> bool:

@@ -125,10 +125,10 @@ class PPOAgent(nn.Module):
         """One PPO update on ``rollout`` every ``update_every`` steps (else nothing).
 
         target, background: (R, 3) of the whole training batch; the rollout's rays are its first M.
-        Returns the diagnostics to log."""
+        Returns the diagnostics to log (the rollout's share of exploration rays at every step)."""
         c = self.cfg
         if step % c.update_every != 0:
-            return {}
+            return {"ppo/explore_fraction": rollout.explore_fraction}
         ro, m = rollout, rollout.states.shape[0]
         alphas, rgbs = self.evaluate_all_bins(field, ro)
         reward, reward_flip = flip_rewards(alphas, rgbs, ro.bits & ro.allowed, background[:m], target[:m],
