@@ -90,7 +90,7 @@ def test_training_mode_samples_and_updates():
         assert key in stats, key
     assert any(not torch.equal(a, b) for a, b in zip(before, agent.actor.parameters()))
     assert stats["ppo/explore_fraction"] == pytest.approx(0.25)
-    assert agent.update(ro, model.field, torch.rand(len(rays), 3), bg, step=3) == {}  # update_every 2
+    assert agent.update(ro, model.field, torch.rand(len(rays), 3), bg, step=3) == {"ppo/explore_fraction": 0.25}  # update_every 2: no update
 
 
 @pytest.mark.parametrize("name", ["ppo-nerf", "ppo-nerf-paper"])
