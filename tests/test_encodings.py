@@ -213,3 +213,14 @@ def test_cpp_nan_input_is_safe():
     x = torch.tensor([[float("nan"), 0.5, 0.5], [0.0, 0.5, 0.5]])
     out = enc(x)  # NaN is treated as 0 by the C++ kernel, never an out-of-range row
     assert torch.isfinite(out).all()
+
+
+def test_extension_build_is_named_after_its_sources_and_flags(tmp_path):
+    src = tmp_path / "a.cpp"
+    src.write_text("int f() { return 1; }\n")
+    name = hash_grid_fast.build_name([str(src)], ["-O3"])
+    assert name.startswith("ppo_nerf_hash_grid_") and name.isidentifier()
+    assert hash_grid_fast.build_name([str(src)], ["-O3"]) == name  # stable: built once per source
+    assert hash_grid_fast.build_name([str(src)], ["-O2"]) != name  # other flags: another build
+    src.write_text("int f() { return 2; }\n")
+    assert hash_grid_fast.build_name([str(src)], ["-O3"]) != name  # another checkout's source: another build

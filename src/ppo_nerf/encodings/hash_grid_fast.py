@@ -16,13 +16,16 @@ Both give the reference's values up to float rounding (see ``hash_grid_reference
 The gradient w.r.t. ``x`` is supported on both backends (computed with torch ops in the
 backward, only when ``x`` requires grad).
 
-``load_extension()`` builds the extension once (cached in the default torch extensions
-dir); if no compiler/ninja exists or the build fails it logs a warning and returns None,
+``load_extension()`` builds the extension once per source: the build is named after a hash of
+the C++ source, the flags and the torch version (``build_name``), so checkouts with different
+sources each keep their own build in the torch extensions dir instead of rebuilding each
+other's. If no compiler/ninja exists or the build fails it logs a warning and returns None,
 and callers fall back to the torch backend. Importing this module never builds anything.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import shutil
@@ -39,6 +42,19 @@ _EXT: Any = None
 _EXT_TRIED = False
 _EXT_ERROR: str | None = None
 _EXT_LOCK = threading.Lock()
+
+
+def build_name(sources: list[str], flags: list[str]) -> str:
+    """The extension's module name: a hash of its sources, flags and torch version.
+
+    torch caches a build by name only; one fixed name made two checkouts with different sources
+    overwrite (and rebuild) each other's copy, and could even load a stale one."""
+    h = hashlib.sha256()
+    for path in sources:
+        with open(path, "rb") as f:
+            h.update(f.read())
+    h.update("\0".join(flags + [torch.__version__]).encode())
+    return f"ppo_nerf_hash_grid_{h.hexdigest()[:16]}"
 
 
 def load_extension(verbose: bool = False) -> Any:
@@ -64,11 +80,12 @@ def load_extension(verbose: bool = False) -> Any:
             flags = ["-O3", "-std=c++17"]
             if torch.backends.openmp.is_available():
                 flags.append("-fopenmp")
+            ldflags = ["-fopenmp"] if "-fopenmp" in flags else []
             _EXT = load(
-                name="ppo_nerf_hash_grid",
+                name=build_name([source], flags + ldflags),
                 sources=[source],
                 extra_cflags=flags,
-                extra_ldflags=["-fopenmp"] if "-fopenmp" in flags else [],
+                extra_ldflags=ldflags,
                 verbose=verbose,
             )
         except Exception as exc:  # a build failure must never break training
