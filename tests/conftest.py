@@ -33,8 +33,8 @@ def tiny_scene(tmp_path_factory) -> Path:
 
 def shrink_config(name: str, data: Path, steps: int, **overrides):
     """Preset ``name`` shrunk to test size on ``data``: CPU, ``steps`` steps, T=2^14 hash tables, a
-    32^3 occupancy grid, 2^13 samples per step from 128 rays, a log line every 5 steps and PPO
-    rollouts of 256 rays. ``overrides`` set dotted config paths, e.g. ``{"train.min_rays": 8}``
+    32^3 occupancy grid, 2^13 samples per step from 128 rays, a log line every 5 steps, PPO
+    rollouts of 256 rays and fp32 MLPs. ``overrides`` set dotted config paths, e.g. ``{"train.min_rays": 8}``
     (pass them as ``**{"train.min_rays": 8}``)."""
     from ppo_nerf.configs import preset
 
@@ -48,6 +48,8 @@ def shrink_config(name: str, data: Path, steps: int, **overrides):
     cfg.model.sampler.occupancy.resolution = 32
     cfg.model.sampler.ppo.occupancy.resolution = 32
     cfg.model.sampler.ppo.rollout_rays = 256
+    # fp32 on every machine, so tests alike with and without bf16 units (test_precision trains bf16)
+    cfg.model.ngp.precision = "fp32"
     for path, value in overrides.items():
         *parents, leaf = path.split(".")
         obj = cfg

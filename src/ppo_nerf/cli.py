@@ -90,6 +90,9 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     s.add_argument("--log2-hashmap-size", type=int, choices=range(12, 25), default=None, metavar="12..24",
                    help="log2 of the hash table size T per level (default 19; smaller = smaller web bundle)")
+    s.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
+                   help="the field's MLPs: auto (default: bf16 on a CPU with AMX-BF16 or AVX512-BF16, else fp32; "
+                        "saved resolved in config.json), fp32 or bf16; a resumed run keeps its own")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
     s.add_argument("--view", action="store_true", help="serve a live web preview that refreshes while training")
     s.add_argument("--view-every", type=_positive_float, default=15.0, help="seconds between live re-exports")

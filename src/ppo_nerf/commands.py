@@ -58,6 +58,7 @@ def build_train_config(args):
     _set_budget(cfg, args)
     if args.log2_hashmap_size is not None:
         cfg.model.ngp.grid.log2_hashmap_size = args.log2_hashmap_size
+    cfg.model.ngp.precision = getattr(args, "precision", None) or "auto"
     return cfg
 
 
@@ -79,6 +80,13 @@ def resume_config(args):
             raise PPONeRFError(f"--resume {run}: the run has {flag} {have}; it cannot change on resume")
     if args.overwrite:
         raise PPONeRFError("--resume continues a run; --overwrite would start it anew: give one of them")
+    if cfg.model.ngp.precision == "auto":  # a config saved before the setting existed: that run trained fp32
+        cfg.model.ngp.precision = "fp32"
+    given = getattr(args, "precision", None)
+    if given not in (None, "auto", cfg.model.ngp.precision) and cfg.model.field_type == "ngp":
+        # one run, one precision: a run's PSNR must be what that precision bought (auto keeps the run's own)
+        raise PPONeRFError(f"--resume {run}: the run trains in precision {cfg.model.ngp.precision}; "
+                           f"--precision {given} cannot change on resume (start a new run)")
     cfg.device = args.device
     _set_budget(cfg, args)
     return cfg

@@ -41,6 +41,7 @@ from ppo_nerf.errors import TrainingError
 from ppo_nerf.eval.metrics import psnr_from_mse
 from ppo_nerf.eval.scene_info import scene_info, write_scene_info
 from ppo_nerf.fields.ngp import max_resolution_from_scene
+from ppo_nerf.fields.precision import describe, resolve_precision
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import build_model, model_state, restore_model, save_config
@@ -90,6 +91,9 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
     val_data = load_dataset(cfg.data, "val", cfg.downscale)
     box = scene_box(cfg, train_data)
     set_scene_resolution(cfg, train_data, box)
+    if cfg.model.field_type == "ngp":  # "auto" saved resolved, so eval and --resume run what training ran
+        cfg.model.ngp.precision = resolve_precision(cfg.model.ngp.precision, device)
+        say(describe(cfg.model.ngp.precision, device))
     model = build_model(cfg, box).to(device).train()
     space = model.space
     optimizer = make_optimizer(model, tc)
@@ -232,6 +236,8 @@ def _train(cfg: RunConfig, run_dir: Path, world: distributed.World, device: torc
                 val = validator(model)
             summary = {"steps": p.step, "train_seconds": p.elapsed,
                        "rays_per_second": p.rays_seen / max(p.elapsed, 1e-9),
+                       "steps_per_second": p.step / max(p.elapsed, 1e-9),
+                       "precision": cfg.model.ngp.precision if cfg.model.field_type == "ngp" else "fp32",
                        "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
                        "device": str(device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
                        "checkpoint": str(last_saved) if last_saved else None, "world_size": world.world_size}

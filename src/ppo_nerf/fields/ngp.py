@@ -11,6 +11,8 @@ from torch import nn
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding
 from ppo_nerf.encodings.spherical_harmonics import sh_encode
 from ppo_nerf.fields.activations import trunc_exp
+from ppo_nerf.fields.fused_mlp import fused_mlp, reference_mlp
+from ppo_nerf.fields.precision import check_precision, compute_dtype
 from ppo_nerf.mlp import mlp
 from ppo_nerf.space import SceneSpace
 
@@ -29,6 +31,16 @@ class NGPFieldConfig:
     """Spherical-harmonics degree of the direction encoding (degree 4 = 16 coefficients)."""
     density_bias: float = -1.0
     """Added to the density pre-activation before exp, so a fresh field starts nearly empty."""
+    precision: str = "auto"
+    """The MLPs' compute precision: "fp32", "bf16" (fp32 master weights; rendering stays fp32) or
+    "auto", which training resolves once to bf16 on a CPU with bf16 units, else fp32, and saves
+    (fields/precision.py). A field built from an unresolved "auto" runs fp32."""
+    mlp_backend: str = "auto"
+    """"fused" (one autograd node per MLP, fields/fused_mlp.py), "torch" (nn.Sequential under
+    autocast, the reference) or "auto": fused on the CPU, torch elsewhere."""
+
+
+MLP_BACKENDS = ("auto", "fused", "torch")
 
 
 class NGPField(nn.Module):
@@ -44,6 +56,14 @@ class NGPField(nn.Module):
         self.encoding = HashGridEncoding(cfg.grid)
         self.density_mlp = mlp(self.encoding.out_dim, cfg.hidden_dim, 1, 1 + cfg.geo_feat_dim)
         self.color_mlp = mlp(cfg.sh_degree ** 2 + cfg.geo_feat_dim, cfg.hidden_dim, 2, 3)
+        self.dtype = compute_dtype(check_precision(cfg.precision))
+        if cfg.mlp_backend not in MLP_BACKENDS:
+            raise ValueError(f"mlp_backend must be one of {MLP_BACKENDS}, got {cfg.mlp_backend!r}")
+
+    def _mlp(self, net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+        """net(x) in the field's precision (the result in that dtype)."""
+        fused = self.cfg.mlp_backend == "fused" or (self.cfg.mlp_backend == "auto" and x.device.type == "cpu")
+        return (fused_mlp if fused else reference_mlp)(net, x, self.dtype)
 
     @property
     def space(self) -> SceneSpace:
@@ -58,8 +78,8 @@ class NGPField(nn.Module):
 
     def _geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         u = self.space.to_unit(x)  # (N, 3) in [0,1]^3: the box, or all of space contracted
-        h = self.density_mlp(self.encoding(u))  # (N, 1 + geo)
-        sigma = trunc_exp(h[:, 0] + self.cfg.density_bias)
+        h = self._mlp(self.density_mlp, self.encoding(u))  # (N, 1 + geo), in the compute dtype
+        sigma = trunc_exp(h[:, 0].float() + self.cfg.density_bias)
         return sigma, h[:, 1:]
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
@@ -77,7 +97,7 @@ class NGPField(nn.Module):
         sh = sh_encode(d, self.cfg.sh_degree)
         if ray_indices is not None:
             sh = sh[ray_indices]
-        rgb = torch.sigmoid(self.color_mlp(torch.cat([sh, geo], -1)))
+        rgb = torch.sigmoid(self._mlp(self.color_mlp, torch.cat([sh.to(geo.dtype), geo], -1)).float())
         return sigma, rgb
 
 

@@ -1,0 +1,93 @@
+"""The field's tiny MLPs as ONE autograd node each, in fp32 or bf16: the CPU fast path.
+
+An ``nn.Sequential`` of Linear/ReLU layers under autograd (and autocast, for bf16) runs, per
+layer, a matmul, a bias add, a ReLU and, in bf16, casts of the weights and activations; its
+backward adds a ReLU mask pass and a bias-gradient sum. At widths of 64 the matmuls are cheap
+(in bf16 on AMX, about a millisecond for 2^16 points) and those elementwise passes over
+(N, 64) activations are most of the time. Here (tiny-cuda-nn's idea, on the CPU):
+
+- forward: each layer is one oneDNN ``linear + bias + ReLU`` (``mkldnn._linear_pointwise``),
+  computed in the compute dtype throughout, saving only each layer's (post-ReLU) output;
+- backward: per layer one matmul for the weight gradient, one for the input gradient, one
+  fused ReLU mask (``threshold_backward`` on the saved output), one bias sum accumulated in fp32.
+
+The master weights stay fp32 (their gradients are returned fp32); only the compute is bf16.
+Where oneDNN is missing or on another device, ``addmm`` + in-place ReLU does the same maths.
+The plain reference is the ``nn.Sequential`` itself (``mlp.mlp``); tests hold the two equal.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def _onednn(x: torch.Tensor) -> bool:
+    return x.device.type == "cpu" and torch.backends.mkldnn.is_available()
+
+
+def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, relu: bool) -> torch.Tensor:
+    if _onednn(x):
+        return torch.ops.mkldnn._linear_pointwise(x, w, b, "relu" if relu else "none", [], "")
+    y = torch.addmm(b, x, w.t())
+    return y.relu_() if relu else y
+
+
+class FusedMLPFunction(torch.autograd.Function):
+    """y = MLP(x): Linear, ReLU, ..., Linear with weights ``params = (W0, b0, W1, b1, ...)``,
+    computed in ``dtype``; y is returned in ``dtype``."""
+
+    @staticmethod
+    def forward(ctx, x, dtype, *params):  # type: ignore[override]
+        ws = [p.to(dtype) for p in params[0::2]]
+        bs = [p.to(dtype) for p in params[1::2]]
+        h = x.to(dtype).contiguous()
+        acts = [h]  # the input of every layer
+        for i, (w, b) in enumerate(zip(ws, bs)):
+            h = _linear(h, w, b, relu=i < len(ws) - 1)
+            if i < len(ws) - 1:
+                acts.append(h)
+        ctx.x_dtype = x.dtype
+        ctx.param_dtypes = [p.dtype for p in params]
+        ctx.save_for_backward(*acts, *ws)
+        return h
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        saved = ctx.saved_tensors
+        n = len(saved) // 2
+        acts, ws = saved[:n], saved[n:]
+        g = grad.to(ws[0].dtype).contiguous()
+        grads: list = [None] * (2 * n)
+        grad_x = None
+        for i in reversed(range(n)):
+            grads[2 * i] = g.t().mm(acts[i]).to(ctx.param_dtypes[2 * i])
+            grads[2 * i + 1] = g.sum(0, dtype=torch.float32).to(ctx.param_dtypes[2 * i + 1])
+            if i > 0:
+                # acts[i] is the previous layer's ReLU output: > 0 exactly where its input was
+                g = torch.ops.aten.threshold_backward(g.mm(ws[i]), acts[i], 0)
+            elif ctx.needs_input_grad[0]:
+                grad_x = g.mm(ws[0]).to(ctx.x_dtype)
+        return (grad_x, None, *grads)
+
+
+def linear_layers(net: nn.Sequential) -> list[nn.Linear]:
+    """The Linear layers of an ``mlp.mlp`` network (Linear, ReLU, ..., Linear), checked."""
+    layers = list(net)
+    linears = layers[0::2]
+    if not all(isinstance(m, nn.Linear) for m in linears) or not all(isinstance(m, nn.ReLU) for m in layers[1::2]):
+        raise ValueError("fused_mlp needs Linear, ReLU, ..., Linear")
+    return linears  # type: ignore[return-value]
+
+
+def fused_mlp(net: nn.Sequential, x: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``net(x)`` through the fused node, computed and returned in ``dtype``."""
+    params = [t for lin in linear_layers(net) for t in (lin.weight, lin.bias)]
+    return FusedMLPFunction.apply(x, dtype, *params)
+
+
+def reference_mlp(net: nn.Sequential, x: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``net(x)`` by plain autograd, under the device's autocast for bf16 (the reference, and the
+    CUDA path)."""
+    with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+        return net(x)
