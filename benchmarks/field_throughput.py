@@ -1,11 +1,14 @@
-"""Training-step throughput of an Instant-NGP field: hash grid fast path vs eager reference.
+"""Training-step throughput of an Instant-NGP field: every grid backend x MLP backend x precision.
 
 One training step = hash encode 2^16 random points + density MLP (32 -> 64 -> 16, ReLU; the
 first output is density) + colour MLP (16 SH + 16 geo -> 64 -> 64 -> 3, sigmoid) + MSE
 backward + Adam step (lr 1e-2, betas (0.9, 0.99), grid eps 1e-15, as the trainer builds it).
-Median of ``--steps`` steps after ``--warmup`` steps, for each fast backend and for the plain
-eager reference (per level, per corner ``table[idx]`` with autograd), in one run, interleaved
-round-robin so that load from other processes hits all configurations alike. Also times
+Median of ``--steps`` steps after ``--warmup`` steps, for each grid backend (cpp, torch), MLP
+backend (torch = nn.Sequential under autocast, fused = fields/fused_mlp.py) and precision (fp32,
+and bf16 where the CPU has bf16 units or ``--bf16 always``), the previous default (cpp grid,
+torch MLPs in fp32, foreach and fused Adam) and the plain eager reference (per level, per corner
+``table[idx]`` with autograd), in one run, interleaved round-robin so that load from other
+processes hits all configurations alike. Also times
 the optimizer alone (foreach / fused / lazy row-sparse Adam) and a bare ``index_add_`` of
 N * L * 8 random rows, the memory-bound floor of the backward scatter.
 
@@ -36,13 +39,17 @@ from ppo_nerf.encodings import hash_grid_fast  # noqa: E402
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding  # noqa: E402
 from ppo_nerf.encodings.spherical_harmonics import sh_encode  # noqa: E402
 from ppo_nerf.engine.optim import adam  # noqa: E402
+from ppo_nerf.fields.fused_mlp import fused_mlp, reference_mlp  # noqa: E402
+from ppo_nerf.fields.precision import cpu_bf16_flags, cpu_has_bf16_units  # noqa: E402
 
 
 class TinyField(torch.nn.Module):
     """Hash grid + density MLP + colour MLP, the shape of the NGP field."""
 
-    def __init__(self, cfg: HashGridConfig):
+    def __init__(self, cfg: HashGridConfig, mlp: str = "torch", dtype: torch.dtype = torch.float32):
         super().__init__()
+        self.mlp = fused_mlp if mlp == "fused" else reference_mlp
+        self.dtype = dtype
         self.grid = HashGridEncoding(cfg)
         self.density_mlp = torch.nn.Sequential(
             torch.nn.Linear(self.grid.out_dim, 64), torch.nn.ReLU(), torch.nn.Linear(64, 16)
@@ -50,13 +57,15 @@ class TinyField(torch.nn.Module):
         self.colour_mlp = torch.nn.Sequential(
             torch.nn.Linear(16 + 16, 64), torch.nn.ReLU(),
             torch.nn.Linear(64, 64), torch.nn.ReLU(),
-            torch.nn.Linear(64, 3), torch.nn.Sigmoid(),
+            torch.nn.Linear(64, 3),
         )
 
     def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.density_mlp(self.grid(x))  # (N, 16)
-        density = torch.exp(h[:, 0])  # trunc_exp in the real field
-        rgb = self.colour_mlp(torch.cat([sh_encode(d, 4), h], dim=-1))  # (N, 3)
+        # as fields/ngp.py: the MLPs in the compute dtype, density and colour back in fp32
+        h = self.mlp(self.density_mlp, self.grid(x), self.dtype)  # (N, 16)
+        density = torch.exp(h[:, 0].float())  # trunc_exp in the real field
+        rgb = torch.sigmoid(self.mlp(self.colour_mlp, torch.cat([sh_encode(d, 4).to(h.dtype), h], dim=-1),
+                                     self.dtype).float())  # (N, 3)
         return density, rgb
 
 
@@ -73,10 +82,12 @@ def sync(device: torch.device) -> None:
 class Trainee:
     """One field + optimizer to time; ``step()`` runs and times one training step."""
 
-    def __init__(self, name, cfg, optim_kind, data, device, seed=0):
+    def __init__(self, name, cfg, optim_kind, data, device, seed=0, mlp="torch", precision="fp32"):
         torch.manual_seed(seed)
         self.name, self.optim_kind, self.data, self.device = name, optim_kind, data, device
-        self.field = TinyField(cfg).to(device)
+        self.mlp, self.precision = mlp, precision
+        dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+        self.field = TinyField(cfg, mlp, dtype).to(device)
         groups = param_groups(self.field)
         if optim_kind == "fused":
             self.opt = adam(groups, lr=1e-2, betas=(0.9, 0.99))
@@ -213,6 +224,8 @@ def main(argv=None) -> None:
     ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     ap.add_argument("--no-reference", action="store_true", help="skip the eager reference (ratio not printed)")
     ap.add_argument("--no-micro", action="store_true", help="skip optimizer/scatter micro-benchmarks")
+    ap.add_argument("--bf16", default="auto", choices=["auto", "always"],
+                    help="time bf16 where the CPU has bf16 units (auto) or everywhere (always: emulated bf16 too)")
     args = ap.parse_args(argv)
 
     if args.threads > 0:
@@ -246,34 +259,47 @@ def main(argv=None) -> None:
         backends = ["cpp", "torch"] if device.type == "cpu" and hash_grid_fast.load_extension() else ["torch"]
     else:
         backends = [args.backend]
-    fast = [
-        Trainee(f"fast  backend={backend}", HashGridConfig(**{**base.__dict__, "backend": backend}), optim_kind, data, device)
-        for backend in backends
-        for optim_kind in ("foreach", "fused")
+    precisions = ["fp32", "bf16"] if args.bf16 == "always" or (device.type == "cpu" and cpu_has_bf16_units()) else ["fp32"]
+    print(f"CPU bf16 units: {', '.join(cpu_bf16_flags()) or 'none'}; precisions timed: {', '.join(precisions)}")
+    fast = [Trainee("previous default", HashGridConfig(**{**base.__dict__, "backend": backends[0]}), kind, data, device)
+            for kind in ("foreach", "fused")]  # grid backend, torch MLPs in fp32: the old step, as the baseline
+    fast += [
+        Trainee("", HashGridConfig(**{**base.__dict__, "backend": backend}), "fused", data, device, mlp=mlp,
+                precision=prec)
+        for backend in backends for mlp in ("torch", "fused") for prec in precisions
+        if (backend, mlp, prec) != (backends[0], "torch", "fp32")  # that one is the baseline above
     ]
     ref = None
     if not args.no_reference:
         ref = Trainee("eager reference", HashGridConfig(**{**base.__dict__, "backend": "reference"}), "foreach", data, device)
     run_interleaved(fast, ref, args.steps, args.ref_steps, args.warmup)
-    results = {}
+    report(args, device, fast, ref)
+
+
+def report(args, device, fast: list[Trainee], ref: Trainee | None) -> None:
+    """One line per configuration, the micro-benchmarks, then the ratios to the baseline and the reference."""
+    base_sec = fast[1].median  # the previous default with fused Adam
     for t in fast:
-        results[(t.backend, t.optim_kind)] = t.median
-        print(f"  fast  backend={t.backend:<6} Adam {t.optim_kind:<8}: {t.median * 1e3:8.1f} ms/step  "
-              f"{args.points / t.median / 1e6:6.3f} M points/s")
+        print(f"  {t.name or 'fast':<16} grid={t.backend:<6} mlp={t.mlp:<6} {t.precision:<5} Adam {t.optim_kind:<8}:"
+              f" {t.median * 1e3:8.1f} ms/step  {args.points / t.median / 1e6:6.3f} M points/s"
+              f"  {base_sec / t.median:5.2f} x the previous default")
     ref_sec = None
     if ref is not None:
         ref_sec = ref.median
         print(f"  eager reference    Adam foreach : {ref_sec * 1e3:8.1f} ms/step  {args.points / ref_sec / 1e6:6.3f} M points/s")
     if not args.no_micro:
         print("micro-benchmarks:")
-        for line in micro_benchmarks(base, args.points, device):
+        for line in micro_benchmarks(HashGridConfig(n_levels=args.levels, log2_hashmap_size=args.log2_table),
+                                     args.points, device):
             print(line)
-
-    (best_backend, best_opt), best = min(results.items(), key=lambda kv: kv[1])
-    print(f"fastest: backend={best_backend}, Adam {best_opt}")
-    ratio = f" ({ref_sec / best:.1f} x the eager reference)" if ref_sec else ""
-    print(f"train-step throughput: {args.points / best / 1e6:.2f} M points/s{ratio}")
-
+    for label, pool in (("fp32", [t for t in fast if t.precision == "fp32"]), ("any precision", fast)):
+        best = min(pool, key=lambda t: t.median)
+        ratio = f", {ref_sec / best.median:.1f} x the eager reference" if ref_sec else ""
+        print(f"fastest in {label}: grid={best.backend}, mlp={best.mlp}, {best.precision}, Adam {best.optim_kind}: "
+              f"{base_sec / best.median:.2f} x the previous default{ratio}")
+    best = min(fast, key=lambda t: t.median)
+    ratio = f" ({ref_sec / best.median:.1f} x the eager reference)" if ref_sec else ""
+    print(f"train-step throughput: {args.points / best.median / 1e6:.2f} M points/s{ratio}")
 
 if __name__ == "__main__":
     main()
