@@ -45,6 +45,7 @@ from ppo_nerf.engine.validation import Validator
 from ppo_nerf.errors import TrainingError
 from ppo_nerf.eval.metrics import psnr_from_mse
 from ppo_nerf.eval.scene_info import write_scene_info
+from ppo_nerf.fields.precision import describe, resolve_precision
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import build_model, fit_to_scene, model_state, restore_model, save_config
@@ -91,6 +92,9 @@ class Trainer:
         train_data = load_dataset(cfg.data, "train", cfg.downscale)
         val_data = load_dataset(cfg.data, "val", cfg.downscale)
         cfg, self.box = fit_to_scene(cfg, train_data)
+        if cfg.model.field_type == "ngp":  # "auto" saved resolved, so eval and --resume run what training ran
+            cfg.model.ngp.precision = resolve_precision(cfg.model.ngp.precision, device)
+            self.say(describe(cfg.model.ngp.precision, device))
         self.model = model = build_model(cfg, self.box).to(device).train()
         self.optimizer = make_optimizer(model, cfg.train)
         self.progress = train_state.Progress(n_rays=cfg.train.initial_rays)
@@ -250,6 +254,8 @@ class Trainer:
         if main and p.step > 0 and stopped_by in ("max_steps", "max_time"):
             val = self.validator(self.model)
         summary = {"steps": p.step, "train_seconds": p.elapsed, "rays_per_second": p.rays_seen / max(p.elapsed, 1e-9),
+                   "steps_per_second": p.step / max(p.elapsed, 1e-9),
+                   "precision": self.cfg.model.ngp.precision if self.cfg.model.field_type == "ngp" else "fp32",
                    "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
                    "device": str(self.device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
                    "checkpoint": str(self.last_saved) if self.last_saved else None,
