@@ -224,8 +224,12 @@ def _check_dataset(root: Path, split: str, downscale: int) -> None:
         return
     cams = ds.cameras
     n = len(ds)
-    assert n >= 1 and ds.images.shape == (n, cams.height, cams.width, 4)
-    assert torch.isfinite(ds.images).all() and 0 <= float(ds.images.min()) and float(ds.images.max()) <= 1
+    images = list(ds.images) if isinstance(ds.images, list) else [ds.images]  # a list: frames of several sizes
+    if isinstance(ds.images, list):
+        assert [tuple(im.shape) for im in images] == [(int(h), int(w), 4) for w, h in zip(cams.widths, cams.heights)]
+    assert n >= 1 and (isinstance(ds.images, list) or ds.images.shape == (n, cams.height, cams.width, 4))
+    for im in images:
+        assert torch.isfinite(im).all() and 0 <= float(im.min()) and float(im.max()) <= 1
     assert cams.c2w.shape == (n, 4, 4) and torch.isfinite(cams.c2w).all()
     for t in (cams.fx, cams.fy, cams.cx, cams.cy):
         assert t.shape == (n,) and torch.isfinite(t).all()

@@ -20,7 +20,12 @@ FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 @dataclass
 class Cameras:
-    """A batch of N pinhole cameras sharing one image size."""
+    """A batch of N pinhole cameras, each with its own intrinsics and image size.
+
+    ``width`` / ``height`` are the first camera's size, every camera's where :attr:`uniform`; the
+    per-camera sizes are ``widths`` / ``heights`` (filled from ``width`` / ``height`` where not given,
+    so a set of one size is the case of equal rows). A phone held two ways gives two sizes.
+    """
 
     c2w: torch.Tensor  # (N, 4, 4) float32, camera-to-world, OpenGL convention
     fx: torch.Tensor  # (N,) float32, pixels
@@ -30,9 +35,31 @@ class Cameras:
     width: int
     height: int
     distortion: torch.Tensor | None = None  # (N, 4) k1 k2 p1 p2, None where undistorted
+    widths: torch.Tensor | None = None  # (N,) int64 on the CPU (sizes are bookkeeping, not maths)
+    heights: torch.Tensor | None = None  # (N,) int64
+
+    def __post_init__(self):
+        n = len(self)
+        if self.widths is None:
+            self.widths = torch.full((n,), int(self.width), dtype=torch.long)
+        if self.heights is None:
+            self.heights = torch.full((n,), int(self.height), dtype=torch.long)
+        self.widths = torch.as_tensor(self.widths, dtype=torch.long).cpu().reshape(n)
+        self.heights = torch.as_tensor(self.heights, dtype=torch.long).cpu().reshape(n)
+        if n:
+            self.width, self.height = int(self.widths[0]), int(self.heights[0])
 
     def __len__(self) -> int:
         return int(self.c2w.shape[0])
+
+    @property
+    def uniform(self) -> bool:
+        """True where every camera has one image size."""
+        return bool((self.widths == self.width).all() and (self.heights == self.height).all())
+
+    def size(self, index: int) -> tuple[int, int]:
+        """(width, height) of camera ``index``."""
+        return int(self.widths[index]), int(self.heights[index])
 
     def to(self, device) -> "Cameras":
         return replace(
@@ -49,6 +76,7 @@ class Cameras:
         """A subset of the cameras (int, slice, list or tensor of indices)."""
         if isinstance(index, int):
             index = [index]
+        on_cpu = index.cpu() if torch.is_tensor(index) else index  # the sizes stay on the CPU
         return replace(
             self,
             c2w=self.c2w[index],
@@ -57,6 +85,8 @@ class Cameras:
             cx=self.cx[index],
             cy=self.cy[index],
             distortion=None if self.distortion is None else self.distortion[index],
+            widths=self.widths[on_cpu],
+            heights=self.heights[on_cpu],
         )
 
     def downscaled(self, factor: int) -> "Cameras":
@@ -71,6 +101,8 @@ class Cameras:
             cy=self.cy / factor,
             width=self.width // factor,
             height=self.height // factor,
+            widths=self.widths // factor,
+            heights=self.heights // factor,
         )
 
 
@@ -173,12 +205,9 @@ def generate_rays(
 def camera_rays(cameras: Cameras, index: int) -> tuple[torch.Tensor, torch.Tensor]:
     """All rays of camera ``index``, row-major: origins (H*W, 3), directions (H*W, 3)."""
     device = cameras.c2w.device
-    ys, xs = torch.meshgrid(
-        torch.arange(cameras.height, device=device),
-        torch.arange(cameras.width, device=device),
-        indexing="ij",
-    )
-    idx = torch.full((cameras.height * cameras.width,), int(index), dtype=torch.long, device=device)
+    w, h = cameras.size(index)
+    ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
+    idx = torch.full((h * w,), int(index), dtype=torch.long, device=device)
     return generate_rays(cameras, idx, xs.reshape(-1), ys.reshape(-1))
 
 

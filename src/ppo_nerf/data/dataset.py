@@ -5,6 +5,10 @@ NeRF-synthetic (:mod:`ppo_nerf.data.blender`); otherwise ``transforms.json`` ->
 instant-ngp / nerfstudio (:mod:`ppo_nerf.data.instant_ngp`). Every bad input raises
 :class:`ppo_nerf.errors.DatasetError` with one line naming the file and the problem.
 
+Images of one split may differ in size only in the instant-ngp format, where each frame has its own
+intrinsics (a phone held two ways): ``SceneDataset.images`` is then a list of (H_i, W_i, 4) tensors
+instead of one (N, H, W, 4) tensor, and ``cameras.widths`` / ``heights`` hold each frame's size.
+
 ``downscale N`` box-filters premultiplied RGBA over N x N blocks (see
 :func:`ppo_nerf.data.images.downscale_area`); sizes not divisible by N are floored by
 cropping the bottom rows / right columns, and intrinsics are divided by N.
@@ -30,7 +34,7 @@ from ppo_nerf.errors import DatasetError
 class SceneDataset:
     """One split of a dataset, images in memory."""
 
-    images: torch.Tensor  # (N, H, W, 4) float32 in [0, 1], straight alpha
+    images: torch.Tensor | list[torch.Tensor]  # (N, H, W, 4) float32 in [0, 1], straight alpha; a list where sizes differ
     cameras: Cameras
     names: list[str]  # frame names (file stems), e.g. "r_0"
     aabb: torch.Tensor  # (2, 3) float32 scene box min / max
@@ -44,13 +48,15 @@ class SceneDataset:
         centre = 0.5 * (self.aabb[0] + self.aabb[1])
         return centre + (self.aabb - centre) / self.aabb_scale
 
-    def rgb(self, background: torch.Tensor) -> torch.Tensor:
-        """Images composited on ``background`` (3,): rgb * a + bg * (1 - a) -> (N, H, W, 3)."""
+    def rgb(self, background: torch.Tensor) -> torch.Tensor | list[torch.Tensor]:
+        """Images composited on ``background`` (3,): rgb * a + bg * (1 - a) -> (N, H, W, 3) (a list where sizes differ)."""
+        if isinstance(self.images, list):
+            return [composite(img, torch.as_tensor(background, dtype=img.dtype).reshape(3)) for img in self.images]
         bg = torch.as_tensor(background, dtype=self.images.dtype, device=self.images.device).reshape(3)
         return composite(self.images, bg)
 
     def __len__(self) -> int:
-        return int(self.images.shape[0])
+        return len(self.images)
 
 
 def _list_missing(paths: list[Path]) -> str:
@@ -74,6 +80,29 @@ def _resolve_intrinsics(parsed: ParsedSplit, i: int, width: int, height: int) ->
     cy = parsed.cy[i] if parsed.cy[i] is not None else h / 2
     sx, sy = width / w, height / h  # declared w/h may differ from the files' size
     return fx * sx, fy * sy, cx * sx, cy * sy
+
+
+def _read_images(parsed: ParsedSplit, split: str, downscale: int, mixed_sizes: bool
+                 ) -> tuple[list[np.ndarray], list[tuple[int, int]]]:
+    """The split's images (H, W, 4), downscaled, and each one's (width, height) before the downscale.
+    Blender's format has one camera angle for all frames, so there the sizes must agree."""
+    images, sizes = [], []
+    for p in parsed.image_paths:
+        img = read_image(p)  # (H, W, 4)
+        h, w = img.shape[:2]
+        if sizes and (w, h) != sizes[0] and not mixed_sizes:
+            raise DatasetError(
+                f"{p}: image is {w}x{h} but {parsed.image_paths[0]} is {sizes[0][0]}x{sizes[0][1]} "
+                f"(all images of split '{split}' must have one size)"
+            )
+        if downscale > 1:
+            try:
+                img = downscale_area(img, downscale)
+            except ValueError as e:
+                raise DatasetError(f"{p}: {e}") from None
+        images.append(img)
+        sizes.append((w, h))
+    return images, sizes
 
 
 def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int = 1) -> SceneDataset:
@@ -106,26 +135,8 @@ def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int =
             f"{_list_missing(missing)}"
         )
 
-    images, size0 = [], None
-    for p in parsed.image_paths:
-        img = read_image(p)  # (H, W, 4)
-        h, w = img.shape[:2]
-        if size0 is None:
-            size0 = (w, h, p)
-        elif (w, h) != size0[:2]:
-            raise DatasetError(
-                f"{p}: image is {w}x{h} but {size0[2]} is {size0[0]}x{size0[1]} "
-                f"(all images of split '{split}' must have one size)"
-            )
-        if downscale > 1:
-            try:
-                img = downscale_area(img, downscale)
-            except ValueError as e:
-                raise DatasetError(f"{p}: {e}") from None
-        images.append(img)
-    width, height = size0[0], size0[1]
-
-    intr = to_float32([_resolve_intrinsics(parsed, i, width, height) for i in range(len(images))],
+    images, sizes = _read_images(parsed, split, downscale, mixed_sizes=not blender_json.is_file())
+    intr = to_float32([_resolve_intrinsics(parsed, i, w, h) for i, (w, h) in enumerate(sizes)],
                       "intrinsics (fl_x fl_y cx cy, scaled to the images)", parsed.json_path)
     cameras = Cameras(
         c2w=torch.from_numpy(parsed.c2w.astype(np.float32)),
@@ -133,9 +144,11 @@ def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int =
         fy=torch.from_numpy(intr[:, 1].copy()),
         cx=torch.from_numpy(intr[:, 2].copy()),
         cy=torch.from_numpy(intr[:, 3].copy()),
-        width=width,
-        height=height,
+        width=sizes[0][0],
+        height=sizes[0][1],
         distortion=None if parsed.distortion is None else torch.from_numpy(parsed.distortion.copy()),
+        widths=torch.tensor([w for w, _ in sizes]),
+        heights=torch.tensor([h for _, h in sizes]),
     ).downscaled(downscale)
     # the parsers accept positive focal lengths only, but float32 (and the downscale) round 1e-45 to 0
     zero = torch.nonzero((cameras.fx <= 0) | (cameras.fy <= 0)).flatten().tolist()
@@ -143,8 +156,9 @@ def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int =
         raise DatasetError(f"{parsed.json_path}: frame {parsed.names[zero[0]]}: focal length "
                            f"{float(intr[zero[0], 0]):g} x {float(intr[zero[0], 1]):g} pixels is 0 in float32")
 
+    one_size = len({img.shape for img in images}) == 1
     return SceneDataset(
-        images=torch.from_numpy(np.stack(images)),
+        images=torch.from_numpy(np.stack(images)) if one_size else [torch.from_numpy(img) for img in images],
         cameras=cameras,
         names=parsed.names,
         aabb=torch.from_numpy(parsed.aabb.astype(np.float32)),

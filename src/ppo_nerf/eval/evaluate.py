@@ -60,8 +60,10 @@ def evaluate(run_dir: Path, output: Path, data: Optional[str] = None, split: str
         out, secs = timed_render_view(model, dataset.cameras, i, space, background, cfg.train.render_chunk, dev)
         seconds.append(secs)
         pred, gt = out["rgb"], targets[i]
+        w, h = dataset.cameras.size(i)  # views may differ in size (a phone held two ways)
         rec = {"name": dataset.names[i], "psnr": psnr(pred, gt), "ssim": ssim(pred, gt),
-               "samples_per_ray": float(out["samples_per_ray"].float().mean()), "render_seconds": seconds[-1]}
+               "samples_per_ray": float(out["samples_per_ray"].float().mean()), "render_seconds": seconds[-1],
+               "width": w, "height": h}
         if lpips.available:
             rec["lpips"] = lpips(pred, gt)
         per_image.append(rec)
@@ -87,7 +89,7 @@ def evaluate(run_dir: Path, output: Path, data: Optional[str] = None, split: str
         "render_seconds_mean": float(np.mean(seconds)),
         "peak_memory_mb": peak_memory_mb(dev),
         "n_views": n_views, "n_views_in_split": len(dataset),
-        "width": dataset.cameras.width, "height": dataset.cameras.height,
+        "width": dataset.cameras.width, "height": dataset.cameras.height,  # the first view's; per_image has each
     }
     report = {"method": cfg.method, "checkpoint": str(ckpt), "step": step, "data": str(data_dir), "split": split,
               "device": str(dev), "background": list(cfg.background), "results": results, "per_image": per_image}

@@ -39,7 +39,7 @@ def render_view(model: Model, cameras: Cameras, index: int, space: SceneSpace, b
         out = model.render_rays(rays, bg)
         for k in parts:
             parts[k].append(out[k].float().cpu())
-    h, w = cameras.height, cameras.width
+    w, h = cameras.size(index)
     return {"rgb": torch.cat(parts["rgb"]).view(h, w, 3).clamp(0, 1), "depth": torch.cat(parts["depth"]).view(h, w),
             "opacity": torch.cat(parts["opacity"]).view(h, w),
             "samples_per_ray": torch.cat(parts["samples_per_ray"]).view(h, w)}

@@ -22,7 +22,10 @@ def scene_info(data: SceneDataset) -> dict:
     pos = cams.c2w[:, :3, 3] - centre  # (N, 3)
     dist = pos.norm(dim=-1)
     elevation = torch.rad2deg(torch.asin((pos[:, 2] / dist.clamp_min(1e-9)).clamp(-1, 1)))
-    focal = float(cams.fx.median())
+    # The default camera (render, the web viewer) is the first training view, with its own size: the
+    # median focal length over the views of that size, so a portrait view never gets a landscape one's.
+    same = (cams.widths == cams.width) & (cams.heights == cams.height)
+    focal = float(cams.fx[same.to(cams.fx.device)].median())
     return {
         "width": cams.width,
         "height": cams.height,
