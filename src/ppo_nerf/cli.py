@@ -62,10 +62,17 @@ def make_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("process-data", help="photos or a video -> poses (COLMAP) -> a dataset (docs/captures.md)")
     src = s.add_mutually_exclusive_group(required=True)
-    src.add_argument("--images", type=Path, help="folder of photos of one camera")
+    src.add_argument("--images", type=Path, help="folder of photos (any sizes and orientations)")
     src.add_argument("--video", type=Path, help="video file")
     s.add_argument("--frames", type=_positive_int, help="--video: the sharpest frame of each of N windows (50)")
-    s.add_argument("--max-size", type=_positive_int, metavar="PX", help="long side at most PX (mixed sizes: to one)")
+    s.add_argument("--max-size", type=_positive_int, metavar="PX", help="long side of the training copies at most PX "
+                   "(the poses come from the photos at --feature-size)")
+    s.add_argument("--feature-size", type=_positive_int, default=3200, metavar="PX",
+                   help="long side SIFT looks at, at most PX (COLMAP's default 3200)")
+    s.add_argument("--max-features", type=_positive_int, default=8192, metavar="N",
+                   help="SIFT features kept per image (COLMAP's 8192; fewer: faster matching)")
+    s.add_argument("--camera-per-image", action="store_true",
+                   help="one camera (intrinsics) per photo, not one per photo size")
     s.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
                    help="match every pair (photos) or neighbours in name order (a video)")
     s.add_argument("--min-registered", type=float, default=0.5, metavar="SHARE", help="least share posed (0.5)")

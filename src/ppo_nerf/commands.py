@@ -28,8 +28,8 @@ def cmd_make_scene(args) -> int:
 def cmd_process_data(args) -> int:
     from ppo_nerf.capture.process import ProcessConfig, process_data
 
-    flags = ("output", "images", "video", "frames", "max_size", "matcher", "min_registered", "overwrite", "seed",
-             "verbose")
+    flags = ("output", "images", "video", "frames", "max_size", "feature_size", "max_features", "camera_per_image",
+             "matcher", "min_registered", "overwrite", "seed", "verbose")
     print(process_data(ProcessConfig(**{k: getattr(args, k) for k in flags}), log=print).summary())
     return 0
 

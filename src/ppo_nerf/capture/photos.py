@@ -1,12 +1,15 @@
-"""A folder of photos: which files, their sizes, one output size, the resized copies.
+"""A folder of photos: which files, their sizes, the inputs COLMAP reads, the resized copies.
 
 Photos are read with Pillow (imageio's own dependency), turned upright by their EXIF orientation
 (as a phone's gallery shows them) and converted to 8-bit RGB. Every check here reads the headers
-only, so a bad folder fails before anything is written or decoded.
+only, so a bad folder fails before anything is written or decoded. Photos may differ in size and
+orientation: each copy is its own photo fitted to ``--max-size``, and COLMAP gets one camera per
+size (:func:`write_feature_inputs`).
 """
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,8 +20,8 @@ from ppo_nerf.data.images import write_png
 from ppo_nerf.errors import PPONeRFError
 
 PHOTO_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
-ASPECT_TOLERANCE = 0.01
-"""Relative difference of aspect ratios (width / height) that --max-size still resizes to one size."""
+COLMAP_READS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+"""Suffixes COLMAP itself reads: an upright photo of one of these goes to COLMAP as it is (a link)."""
 _SWAPS_SIDES = (5, 6, 7, 8)  # EXIF orientations that turn the image a quarter
 
 
@@ -49,17 +52,22 @@ def list_photos(folder: Path) -> list[Path]:
     return photos
 
 
-def photo_size(path: Path) -> tuple[int, int]:
-    """(width, height) of a photo as shown upright (EXIF orientation applied), from its header."""
+def photo_header(path: Path) -> tuple[tuple[int, int], int]:
+    """((width, height) as shown upright, EXIF orientation 1..8) of a photo, from its header."""
     from PIL import Image
 
     try:
         with Image.open(path) as im:
             w, h = im.size
-            orientation = im.getexif().get(274, 1)
+            orientation = int(im.getexif().get(274, 1) or 1)
     except Exception as e:  # noqa: BLE001 - Pillow raises many kinds for a bad file
         raise PPONeRFError(f"{path}: not a readable image ({first_line(e)})") from None
-    return (h, w) if orientation in _SWAPS_SIDES else (w, h)
+    return ((h, w) if orientation in _SWAPS_SIDES else (w, h)), orientation
+
+
+def photo_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a photo as shown upright (EXIF orientation applied), from its header."""
+    return photo_header(path)[0]
 
 
 def fit_size(width: int, height: int, max_size: int | None) -> tuple[int, int]:
@@ -68,25 +76,6 @@ def fit_size(width: int, height: int, max_size: int | None) -> tuple[int, int]:
         return width, height
     s = max_size / max(width, height)
     return max(1, round(width * s)), max(1, round(height * s))
-
-
-def output_size(paths: list[Path], sizes: list[tuple[int, int]], max_size: int | None) -> tuple[int, int]:
-    """The one size every copy gets. Without ``max_size`` the photos must share one size; with it,
-    one aspect ratio (within ``ASPECT_TOLERANCE``), and the copies get the smallest photo's size
-    fitted to ``max_size``."""
-    w0, h0 = sizes[0]
-    if max_size is None:
-        for p, (w, h) in zip(paths, sizes):
-            if (w, h) != (w0, h0):
-                raise PPONeRFError(f"{p}: image is {w}x{h} but {paths[0].name} is {w0}x{h0}; all images must have "
-                                   f"one size (--max-size PX resizes images of one aspect ratio to one size)")
-        return w0, h0
-    for p, (w, h) in zip(paths, sizes):
-        if abs((w / h) / (w0 / h0) - 1.0) > ASPECT_TOLERANCE:
-            raise PPONeRFError(f"{p}: image is {w}x{h} but {paths[0].name} is {w0}x{h0}; the images must share "
-                               f"one aspect ratio (one camera), even with --max-size")
-    smallest = min(range(len(sizes)), key=lambda i: sizes[i][0] * sizes[i][1])
-    return fit_size(*sizes[smallest], max_size)
 
 
 def load_rgb(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
@@ -115,27 +104,62 @@ def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 @dataclass
 class PhotoSet:
-    """The photos of ``--images DIR`` after the checks: their paths in natural order and the one size of the copies."""
+    """The photos of ``--images DIR`` after the checks: paths in natural order, each one's upright size,
+    EXIF orientation and the size of its copy."""
 
     paths: list[Path]
-    size: tuple[int, int]  # (width, height) of every copy
+    sizes: list[tuple[int, int]]  # (width, height) upright, as the files are
+    orientations: list[int]  # EXIF orientation (1: upright as stored)
+    copy_sizes: list[tuple[int, int]]  # (width, height) of each copy: its size fitted to --max-size
+
+    @property
+    def distinct_copy_sizes(self) -> list[tuple[int, int]]:
+        return sorted(set(self.copy_sizes), key=self.copy_sizes.index)
 
 
 def check_photos(folder: Path, max_size: int | None) -> PhotoSet:
-    """Lists the photos and checks their sizes (headers only); PPONeRFError names the first bad file."""
+    """Lists the photos and reads their sizes (headers only); PPONeRFError names the first bad file."""
     paths = list_photos(folder)
-    sizes = [photo_size(p) for p in paths]
-    return PhotoSet(paths=paths, size=output_size(paths, sizes, max_size))
+    headers = [photo_header(p) for p in paths]
+    sizes = [size for size, _ in headers]
+    return PhotoSet(paths=paths, sizes=sizes, orientations=[o for _, o in headers],
+                    copy_sizes=[fit_size(w, h, max_size) for w, h in sizes])
 
 
-def write_copies(photos: PhotoSet, out_dir: Path) -> list[str]:
-    """Writes every photo as ``out_dir/STEM.png`` at the set's size; returns the file names, in order."""
+def copy_name(path: Path) -> str:
+    """The name of a photo's copy in the dataset's ``images/``."""
+    return f"{path.stem}.png"
+
+
+def write_feature_inputs(photos: PhotoSet, out_dir: Path, feature_size: int) -> dict[str, str]:
+    """What COLMAP reads: each photo in ``out_dir/WxH/`` (its upright size, so one COLMAP camera per
+    size), as a link to the file itself where COLMAP can read it as it is (upright as stored, a
+    suffix COLMAP reads: its EXIF focal length then seeds the camera), else as an upright PNG fitted
+    to ``feature_size``. Returns copy name -> the path under ``out_dir`` that COLMAP is given."""
+    inputs = {}
+    for p, (w, h), orientation in zip(photos.paths, photos.sizes, photos.orientations):
+        as_is = orientation == 1 and p.suffix.lower() in COLMAP_READS
+        size = (w, h) if as_is else fit_size(w, h, feature_size)
+        rel = f"{size[0]}x{size[1]}/{p.name if as_is else copy_name(p)}"
+        (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+        if as_is:
+            os.symlink(p.resolve(), out_dir / rel)
+        else:
+            write_png(out_dir / rel, load_rgb(p, size))
+        inputs[copy_name(p)] = rel
+    return inputs
+
+
+def write_copies(photos: PhotoSet, out_dir: Path, only: set[str] | None = None) -> list[str]:
+    """Writes each photo (those named in ``only``, where given) as ``out_dir/STEM.png`` at its copy size;
+    returns the file names, in order."""
     out_dir.mkdir(parents=True, exist_ok=True)
     names = []
-    for p in photos.paths:
-        name = f"{p.stem}.png"
-        write_png(out_dir / name, load_rgb(p, photos.size))
-        names.append(name)
+    for p, size in zip(photos.paths, photos.copy_sizes):
+        name = copy_name(p)
+        if only is None or name in only:
+            write_png(out_dir / name, load_rgb(p, size))
+            names.append(name)
     return names
 
 

@@ -1,18 +1,22 @@
 """``ppo-nerf process-data``: photos or a video -> COLMAP poses -> an instant-ngp dataset folder.
 
 The pipeline, top to bottom: check the inputs (headers only) and the output folder, check that
-pycolmap imports, then inside a temporary sibling of the output (:mod:`.staging`): the images
-(resized copies, :mod:`.photos`, or the sharpest video frames, :mod:`.frames`), structure from
-motion (:mod:`.colmap`), the share of images registered, the poses in the project's world
-(:mod:`.poses`) and ``transforms.json``; the sibling becomes the output folder only at the end.
+pycolmap imports, then inside a temporary sibling of the output (:mod:`.staging`): what COLMAP
+reads (the photos themselves, or upright copies, one folder per size, :mod:`.photos`; or the
+sharpest video frames, :mod:`.frames`), structure from motion on them at their own resolution
+(:mod:`.colmap`), the share of images registered (else the cause and what to try,
+:mod:`.diagnosis`), the poses in the project's world (:mod:`.poses`), the copies at ``--max-size``
+and ``transforms.json`` with the intrinsics scaled to the copies; the sibling becomes the output
+folder only at the end.
 
 The output folder (docs/captures.md):
 - ``transforms.json``: instant-ngp / nerfstudio keys that :mod:`ppo_nerf.data.instant_ngp` reads:
-  ``camera_model`` OPENCV, ``fl_x fl_y cx cy w h k1 k2 p1 p2`` (one camera), ``aabb_scale`` and
-  ``frames`` (``file_path`` ``images/NAME.png``, ``transform_matrix`` camera-to-world, OpenGL),
-  in natural name order; besides, ``colmap_to_world`` (the 4x4 similarity from COLMAP's world)
-  and ``process_data`` (what was registered, the error, the matcher, pycolmap's version);
-- ``images/``: the registered images as 8-bit RGB PNG at the one size;
+  ``camera_model`` OPENCV, ``aabb_scale`` and ``frames`` (``file_path`` ``images/NAME.png``,
+  ``transform_matrix`` camera-to-world, OpenGL, and each frame's own ``fl_x fl_y cx cy w h k1 k2
+  p1 p2``), in natural name order; the same intrinsics also at the top level where every frame
+  has one camera; besides, ``colmap_to_world`` (the 4x4 similarity from COLMAP's world) and
+  ``process_data`` (what was registered, the error, the matcher, pycolmap's version);
+- ``images/``: the registered images as 8-bit RGB PNG, each its photo fitted to ``--max-size``;
 - ``colmap/sparse/0/``: COLMAP's model (``cameras.bin``, ``images.bin``, ``points3D.bin``).
 - ``process_data.json``: the counts, the mean reprojection error, the time of each step, the settings
   and the pycolmap version.
@@ -28,9 +32,12 @@ from typing import Callable
 
 import numpy as np
 
-from ppo_nerf.capture.colmap import MATCHERS, SfMResult, reconstruct, require_pycolmap
+from ppo_nerf.capture.colmap import FEATURE_SIZE, MATCHERS, MAX_FEATURES, SfMResult, reconstruct, require_pycolmap
+from ppo_nerf.capture.diagnosis import diagnose
 from ppo_nerf.capture.frames import extract_frames, probe_video
-from ppo_nerf.capture.photos import check_photos, write_copies
+from ppo_nerf.capture.photos import (PhotoSet, check_photos, copy_name, fit_size, load_rgb, resize_rgb, write_copies,
+                                     write_feature_inputs)
+from ppo_nerf.data.images import write_png
 from ppo_nerf.capture.poses import CAMERA_RADIUS, Normalization, normalize_poses
 from ppo_nerf.capture.staging import check_output, staged_folder
 from ppo_nerf.errors import PPONeRFError
@@ -47,17 +54,26 @@ class ProcessConfig:
     output: Path
     """``--output``: the dataset folder to write (new, empty, or replaced with ``overwrite``)."""
     images: Path | None = None
-    """``--images``: a folder of photos (PNG, JPEG, TIFF, BMP, WebP; not its subfolders) of one camera.
-    Exactly one of ``images`` and ``video``."""
+    """``--images``: a folder of photos (PNG, JPEG, TIFF, BMP, WebP; not its subfolders), of any sizes
+    and orientations. Exactly one of ``images`` and ``video``."""
     video: Path | None = None
     """``--video``: a video file that ffmpeg reads (mp4, mov, mkv, ...)."""
     frames: int | None = None
     """``--frames``: with ``video``, how many frames to keep: the sharpest of each of that many even
     windows of the video (None: ``DEFAULT_FRAMES``, 50; all frames where the video has fewer)."""
     max_size: int | None = None
-    """``--max-size``: the long side of the copies at most this many pixels (never enlarged); photos of
-    one aspect ratio but different sizes all get the smallest one's size. None: the photos' own size,
-    which must then be one for all."""
+    """``--max-size``: the long side of the copies written for training at most this many pixels (never
+    enlarged), each photo on its own. Poses come from the photos at ``feature_size`` whatever this is.
+    None: the photos' own size."""
+    feature_size: int = FEATURE_SIZE
+    """``--feature-size``: the long side at most this many pixels where SIFT looks for features (COLMAP's
+    default, 3200; larger photos are downsampled for the features only, the poses stay theirs)."""
+    max_features: int = MAX_FEATURES
+    """``--max-features``: SIFT features kept per image (COLMAP's default 8192); fewer makes matching
+    faster (its time grows with the square of this) at some risk for photos far apart."""
+    camera_per_image: bool = False
+    """``--camera-per-image``: one COLMAP camera (intrinsics) per photo; otherwise one per photo size,
+    so the same phone held two ways gives two cameras."""
     matcher: str = "exhaustive"
     """``--matcher``: ``exhaustive`` matches every pair (photos in any order; time grows with the square
     of their number), ``sequential`` each image with its neighbours in name order (a video)."""
@@ -83,7 +99,8 @@ class ProcessResult:
     registered: list[str]  # copies in images/, in the order of transforms.json
     unregistered: list[str]  # the input files (photos) or frames that got no pose
     mean_reprojection_error: float
-    size: tuple[int, int]
+    sizes: list[tuple[int, int]]  # the distinct sizes of the copies, in frame order
+    n_cameras: int
     aabb_scale: int
     seconds: dict[str, float] = field(default_factory=dict)  # images or frames, features, matching, mapping, total
 
@@ -94,9 +111,11 @@ class ProcessResult:
         import pycolmap
 
         return {"source": str(cfg.images if cfg.images is not None else cfg.video), "matcher": cfg.matcher,
-                "frames": cfg.frames, "max_size": cfg.max_size, "seed": cfg.seed, "n_images": self.n_images,
-                "registered": len(self.registered), "unregistered": self.unregistered,
-                "mean_reprojection_error_px": self.mean_reprojection_error, "size": list(self.size),
+                "frames": cfg.frames, "max_size": cfg.max_size, "feature_size": cfg.feature_size,
+                "max_features": cfg.max_features, "camera_per_image": cfg.camera_per_image, "seed": cfg.seed,
+                "n_images": self.n_images, "registered": len(self.registered), "unregistered": self.unregistered,
+                "mean_reprojection_error_px": self.mean_reprojection_error,
+                "sizes": [list(s) for s in self.sizes], "cameras": self.n_cameras,
                 "aabb_scale": self.aabb_scale, "seconds": self.seconds, "pycolmap": pycolmap.__version__,
                 "machine": {"platform": platform.platform(), "cpus": os.cpu_count()}}
 
@@ -104,7 +123,7 @@ class ProcessResult:
         steps = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items() if k != "total")
         line = (f"registered {len(self.registered)} of {self.n_images} images, mean reprojection error "
                 f"{self.mean_reprojection_error:.2f} px, {self.seconds['total']:.1f} s ({steps}); "
-                f"{self.size[0]}x{self.size[1]}, aabb_scale {self.aabb_scale} -> {self.output / 'transforms.json'}")
+                f"{', '.join(f'{w}x{h}' for w, h in self.sizes)}, aabb_scale {self.aabb_scale} -> {self.output / 'transforms.json'}")
         if self.unregistered:
             line += f"; not registered: {_listed(self.unregistered)}"
         return line
@@ -120,6 +139,10 @@ def check_config(cfg: ProcessConfig) -> None:
         raise PPONeRFError(f"--frames must be at least 2, got {cfg.frames}")
     if cfg.max_size is not None and cfg.max_size < 16:
         raise PPONeRFError(f"--max-size must be at least 16 pixels, got {cfg.max_size}")
+    if cfg.feature_size < 16:
+        raise PPONeRFError(f"--feature-size must be at least 16 pixels, got {cfg.feature_size}")
+    if cfg.max_features < 16:
+        raise PPONeRFError(f"--max-features must be at least 16, got {cfg.max_features}")
     if cfg.matcher not in MATCHERS:
         raise PPONeRFError(f"--matcher must be one of {', '.join(MATCHERS)}, got {cfg.matcher!r}")
     if not 0.0 < cfg.min_registered <= 1.0:
@@ -135,66 +158,133 @@ def process_data(cfg: ProcessConfig, log: Callable[[str], None] | None = None) -
     source = Path(cfg.images if cfg.images is not None else cfg.video)
     check_output(output, cfg.overwrite, (source,))
     photos = check_photos(source, cfg.max_size) if cfg.images is not None else None
-    if photos is None:
-        probe_video(source)
+    largest_side = max(max(s) for s in photos.sizes) if photos is not None else max(probe_video(source))
     require_pycolmap()
 
     with staged_folder(output, cfg.overwrite) as tmp:
-        image_dir, seconds = tmp / "images", {}
-        t = time.perf_counter()
-        if photos is not None:
-            say(f"process-data: {len(photos.paths)} images from {source}, copied at {photos.size[0]}x{photos.size[1]}")
-            names = write_copies(photos, image_dir)
-            sources = {n: p.name for n, p in zip(names, photos.paths)}
-            seconds["images"] = time.perf_counter() - t
-        else:
-            say(f"process-data: frames of {source}")
-            names = extract_frames(source, cfg.frames or DEFAULT_FRAMES, cfg.max_size, image_dir, log)
-            sources = {n: n for n in names}
-            seconds["frames"] = time.perf_counter() - t
+        seconds: dict[str, float] = {}
+        inputs, sources = _colmap_inputs(cfg, source, photos, tmp / "colmap" / "input", seconds, say)
+        names = list(inputs)
         if len(names) < 2:
             raise PPONeRFError(f"{source}: {len(names)} image; structure from motion needs at least 2")
-
-        sfm = reconstruct(image_dir, names, tmp / "colmap", cfg.matcher, cfg.seed, cfg.num_threads, cfg.verbose, log)
-        registered = [n for n in names if sfm is not None and n in sfm.w2c]
-        failed = [sources[n] for n in names if n not in registered]
-        if len(registered) < 2 or len(registered) < cfg.min_registered * len(names):
-            raise PPONeRFError(
-                f"{source}: registered {len(registered)} of {len(names)} images "
-                f"({100 * len(registered) / len(names):.0f} %), fewer than --min-registered "
-                f"{100 * cfg.min_registered:.0f} %; not registered: {_listed(failed)}")
+        sfm = reconstruct(tmp / "colmap" / "input", [inputs[n] for n in names], tmp / "colmap", cfg.matcher,
+                          cfg.seed, cfg.num_threads, cfg.verbose, log, cfg.feature_size, cfg.max_features,
+                          cfg.camera_per_image)
+        registered = [n for n in names if inputs[n] in sfm.w2c]
+        _check_registered(cfg, source, names, registered, inputs, sources, sfm, largest_side)
         seconds.update(sfm.seconds)
-        c2w, norm = normalize_poses(np.stack([sfm.w2c[n] for n in registered]))
-        for n in names:
-            if n not in registered:
-                (image_dir / n).unlink()
-        (tmp / "colmap" / "database.db").unlink(missing_ok=True)
-        write_json(tmp / "transforms.json", transforms_json(sfm, registered, c2w, norm, failed, cfg))
+        t = time.perf_counter()
+        copy_sizes = _write_training_copies(cfg, photos, registered, inputs, tmp, say)
+        seconds["copies"] = time.perf_counter() - t
+        c2w, norm = normalize_poses(np.stack([sfm.w2c[inputs[n]] for n in registered]))
+        for leftover in ("input", "database.db"):
+            _remove(tmp / "colmap" / leftover)
+        failed = [sources[n] for n in names if n not in registered]
+        intrinsics = [scaled_intrinsics(sfm, inputs[n], copy_sizes[n]) for n in registered]
+        write_json(tmp / "transforms.json", transforms_json(sfm, registered, intrinsics, c2w, norm, failed, cfg))
         seconds["total"] = time.perf_counter() - t0
+        sizes = [copy_sizes[n] for n in registered]
         result = ProcessResult(output=output, n_images=len(names), registered=registered, unregistered=failed,
-                               mean_reprojection_error=sfm.mean_reprojection_error, size=(sfm.width, sfm.height),
+                               mean_reprojection_error=sfm.mean_reprojection_error,
+                               sizes=sorted(set(sizes), key=sizes.index),
+                               n_cameras=len({id(sfm.cameras[inputs[n]]) for n in registered}),
                                aabb_scale=norm.aabb_scale, seconds=seconds)
         # How these poses were made, beside them: the counts, the fit, the times, the settings.
         write_json(tmp / "process_data.json", result.record(cfg))
     return result
 
 
-def transforms_json(sfm: SfMResult, names: list[str], c2w: np.ndarray, norm: Normalization,
+def _colmap_inputs(cfg: ProcessConfig, source: Path, photos: PhotoSet | None, input_dir: Path,
+                   seconds: dict, say: Callable[[str], None]) -> tuple[dict[str, str], dict[str, str]]:
+    """What COLMAP reads, under ``input_dir``: copy name -> its path there, and copy name -> the input's name."""
+    t = time.perf_counter()
+    if photos is not None:
+        sizes = sorted(set(photos.sizes), key=photos.sizes.index)
+        say(f"process-data: {len(photos.paths)} images from {source} ({', '.join(f'{w}x{h}' for w, h in sizes)}), "
+            f"copies at {cfg.max_size or 'full'} px")
+        inputs = write_feature_inputs(photos, input_dir, cfg.feature_size)
+        sources = {n: p.name for n, p in zip(inputs, photos.paths)}
+        seconds["images"] = time.perf_counter() - t
+    else:
+        say(f"process-data: frames of {source}")
+        frames = extract_frames(source, cfg.frames or DEFAULT_FRAMES, cfg.feature_size, input_dir / "frames", say)
+        inputs = {n: f"frames/{n}" for n in frames}
+        sources = {n: n for n in frames}
+        seconds["frames"] = time.perf_counter() - t
+    return inputs, sources
+
+
+def _check_registered(cfg: ProcessConfig, source: Path, names: list[str], registered: list[str],
+                      inputs: dict[str, str], sources: dict[str, str], sfm: SfMResult, largest_side: int) -> None:
+    """PPONeRFError, with the likely cause and what to try, where too few images got a pose."""
+    if len(registered) >= 2 and len(registered) >= cfg.min_registered * len(names):
+        return
+    failed = [n for n in names if n not in registered]
+    why = diagnose([inputs[n] for n in failed], sfm.keypoints, sfm.verified_pairs, bool(sfm.w2c),
+                   video=cfg.video is not None, matcher=cfg.matcher, feature_size=cfg.feature_size,
+                   largest_side=largest_side)
+    raise PPONeRFError(
+        f"{source}: registered {len(registered)} of {len(names)} images "
+        f"({100 * len(registered) / len(names):.0f} %), fewer than --min-registered "
+        f"{100 * cfg.min_registered:.0f} %: {why}; not registered: {_listed([sources[n] for n in failed])}")
+
+
+def _write_training_copies(cfg: ProcessConfig, photos: PhotoSet | None, registered: list[str],
+                           inputs: dict[str, str], tmp: Path, say: Callable[[str], None]) -> dict[str, tuple[int, int]]:
+    """The registered images in ``tmp/images`` at ``--max-size``; returns copy name -> its (width, height)."""
+    image_dir = tmp / "images"
+    if photos is not None:
+        write_copies(photos, image_dir, only=set(registered))
+        sizes = dict(zip((copy_name(p) for p in photos.paths), photos.copy_sizes))
+        return {n: sizes[n] for n in registered}
+    image_dir.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for n in registered:  # the frames COLMAP saw, fitted to --max-size
+        rgb = load_rgb(tmp / "colmap" / "input" / inputs[n])
+        out[n] = fit_size(rgb.shape[1], rgb.shape[0], cfg.max_size)
+        write_png(image_dir / n, resize_rgb(rgb, out[n]))
+    say(f"  {len(registered)} copies written")
+    return out
+
+
+def scaled_intrinsics(sfm: SfMResult, colmap_name: str, size: tuple[int, int]) -> dict:
+    """The frame's camera as ``transforms.json`` keys, scaled from the image COLMAP saw to its copy's ``size``.
+    Distortion works on normalised coordinates, so it does not scale."""
+    cam = sfm.cameras[colmap_name]
+    fx, fy, cx, cy, k1, k2, p1, p2 = cam.params
+    sx, sy = size[0] / cam.width, size[1] / cam.height
+    return {"fl_x": fx * sx, "fl_y": fy * sy, "cx": cx * sx, "cy": cy * sy, "w": size[0], "h": size[1],
+            "k1": k1, "k2": k2, "p1": p1, "p2": p2}
+
+
+def _remove(path: Path) -> None:
+    import shutil
+
+    if path.is_dir():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def transforms_json(sfm: SfMResult, names: list[str], intrinsics: list[dict], c2w: np.ndarray, norm: Normalization,
                     unregistered: list[str], cfg: ProcessConfig) -> dict:
-    """The contents of ``transforms.json`` (module docstring) for the registered ``names`` and their poses."""
-    fx, fy, cx, cy, k1, k2, p1, p2 = sfm.params
+    """The contents of ``transforms.json`` (module docstring) for the registered ``names``, their
+    intrinsics and poses. The intrinsics are also written at the top level where every frame shares them,
+    so that a reader of one camera only still reads the file."""
+    shared = intrinsics[0] if all(i == intrinsics[0] for i in intrinsics) else {}
     return {
         "camera_model": "OPENCV",
-        "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": sfm.width, "h": sfm.height,
-        "k1": k1, "k2": k2, "p1": p1, "p2": p2,
+        **shared,
         "aabb_scale": norm.aabb_scale,
         "colmap_to_world": norm.matrix().tolist(),
         "process_data": {
             "registered": len(names), "images": len(names) + len(unregistered), "unregistered": unregistered,
             "mean_reprojection_error_px": sfm.mean_reprojection_error, "points": sfm.n_points,
-            "matcher": cfg.matcher, "mean_camera_distance": CAMERA_RADIUS, "pycolmap": sfm.version,
+            "matcher": cfg.matcher, "feature_size": cfg.feature_size, "max_features": cfg.max_features,
+            "mean_camera_distance": CAMERA_RADIUS, "pycolmap": sfm.version,
         },
-        "frames": [{"file_path": f"images/{n}", "transform_matrix": m.tolist()} for n, m in zip(names, c2w)],
+        "frames": [{"file_path": f"images/{n}", "transform_matrix": m.tolist(), **intr}
+                   for n, m, intr in zip(names, c2w, intrinsics)],
     }
 
 
