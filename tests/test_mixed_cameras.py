@@ -183,10 +183,12 @@ def env_two_ways(tmp_path_factory) -> tuple[Path, Path]:
 
 @needs_pycolmap
 def test_pose_recovery_from_views_in_two_orientations(env_two_ways, tmp_path):
+    from ppo_nerf.capture.process import ProcessConfig, process_data
+
     scene, photos = env_two_ways
     full, small = tmp_path / "full", tmp_path / "small"
-    code, stdout, err = run_cli("process-data", "--images", photos, "--output", full)
-    assert code == 0, err
+    # one thread: COLMAP's multithreaded steps are not repeatable to the bit, and the two runs are compared
+    result = process_data(ProcessConfig(output=full, images=photos, num_threads=1))
     rot, pos, registered = pose_errors(full, ground_truth(scene))
     assert registered >= 0.9 * 36 and rot.max() < 1.0 and pos.max() < 0.01 * CAMERA_RADIUS, (rot.max(), pos.max())
     meta = json.loads((full / "transforms.json").read_text())
@@ -196,10 +198,9 @@ def test_pose_recovery_from_views_in_two_orientations(env_two_ways, tmp_path):
         landscape = int(Path(fr["file_path"]).stem[2:]) % 2 == 0
         assert (fr["w"], fr["h"]) == ((192, 144) if landscape else (144, 192))
         assert abs(fr["fl_x"] / true_f - 1) < 0.02 and abs(fr["cx"] - fr["w"] / 2) < 1e-6
-    assert "192x144, 144x192" in stdout.strip().splitlines()[-1]
+    assert "192x144, 144x192" in result.summary()
     # --max-size: copies at 96 px, the same poses (found on the same full-size views), intrinsics halved
-    code, _, err = run_cli("process-data", "--images", photos, "--max-size", 96, "--output", small)
-    assert code == 0, err
+    process_data(ProcessConfig(output=small, images=photos, max_size=96, num_threads=1))
     meta_small = json.loads((small / "transforms.json").read_text())
     assert [f["file_path"] for f in meta_small["frames"]] == [f["file_path"] for f in meta["frames"]]
     for a, b in zip(meta["frames"], meta_small["frames"]):
@@ -208,7 +209,7 @@ def test_pose_recovery_from_views_in_two_orientations(env_two_ways, tmp_path):
         assert b["cx"] == pytest.approx(a["cx"] / 2) and b["k1"] == a["k1"]
         assert read_image(small / b["file_path"]).shape[:2] == (b["h"], b["w"])
     ds = load_dataset(small, "train")
-    assert sorted({tuple(im.shape[:2]) for im in ds.images}) == [(48, 72), (72, 48)]
+    assert sorted({tuple(im.shape[:2]) for im in ds.images}) == [(72, 96), (96, 72)]
 
 
 @needs_pycolmap
