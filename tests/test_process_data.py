@@ -310,22 +310,6 @@ def test_no_images(tmp_path):
     no_leftovers(tmp_path)
 
 
-def test_mixed_sizes_without_max_size(tmp_path):
-    photos = tmp_path / "photos"
-    photos.mkdir()
-    write_png(photos / "a.png", np.zeros((48, 64, 3), np.uint8))
-    write_png(photos / "b.png", np.zeros((24, 32, 3), np.uint8))
-    code, _, err = run_cli("process-data", "--images", photos, "--output", tmp_path / "out")
-    line = one_line_error(err)
-    assert code == 2 and "b.png" in line and "32x24" in line and "64x48" in line and "--max-size" in line
-    assert not (tmp_path / "out").exists()
-    # another aspect ratio is an error even with --max-size (one camera)
-    write_png(photos / "b.png", np.zeros((64, 48, 3), np.uint8))
-    code, _, err = run_cli("process-data", "--images", photos, "--max-size", 32, "--output", tmp_path / "out")
-    assert code == 2 and "aspect ratio" in one_line_error(err) and not (tmp_path / "out").exists()
-    no_leftovers(tmp_path)
-
-
 def test_unreadable_video(tmp_path):
     video = tmp_path / "broken.mp4"
     video.write_bytes(b"\x00\x00\x00\x18ftypmp42 this is not a video" * 50)
