@@ -140,6 +140,10 @@ def make_parser() -> argparse.ArgumentParser:
                         "f16: every weight float16, exact")
     s.add_argument("--include-source", action="store_true",
                    help="write the run's local path into manifest.json (off: method, checkpoint name and step only)")
+    s.add_argument("--format", choices=("neural", "baked"), default="neural",
+                   help="neural (default): the hash-grid field and the PPO policy in the shader; baked: the field "
+                        "sampled once into a voxel grid, one texel fetch per sample (docs/web.md)")
+    s.add_argument("--bake-resolution", type=_positive_int, default=128, help="voxels per side of a baked bundle")
     s.set_defaults(func=cmd_export)
 
     s = sub.add_parser("view", help="serve a web bundle (or a run, exported first) and print its URL")

@@ -115,6 +115,13 @@ def cmd_train(args) -> int:
 def cmd_export(args) -> int:
     from ppo_nerf.web.export import export_run, format_summary
 
+    if args.format == "baked":
+        from ppo_nerf.web.bake import BakeConfig
+        from ppo_nerf.web.baked_bundle import export_baked_run
+
+        cfg = BakeConfig(resolution=args.bake_resolution, early_termination=args.early_termination)
+        print(format_summary(export_baked_run(Path(args.run), Path(args.output), cfg, args.include_source)))
+        return 0
     print(format_summary(export_run(Path(args.run), Path(args.output), early_termination=args.early_termination,
                                     precision=args.precision, include_source=args.include_source)))
     return 0

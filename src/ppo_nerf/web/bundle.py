@@ -234,6 +234,8 @@ def load_bundle(bundle: Path, mode: Optional[str] = None, device: torch.device =
     (default: the bundle's own kind)."""
     manifest = read_manifest(bundle)
     where = Path(bundle) / "manifest.json"
+    if manifest.get("kind", "neural") != "neural":  # web/baked_bundle.py reads a baked one
+        raise BundleError(f"{where}: a {manifest['kind']} bundle, not a neural one (web.baked_bundle.load_baked reads it)")
     try:
         tensors = decode_tensors(manifest, read_tensors(bundle, manifest, verify))  # its own errors name weights.bin
         mode = mode or manifest["sampler"]["kind"]

@@ -14,7 +14,7 @@
 import { OrbitControls, pinhole } from "./camera.js";
 import { createContext, ViewerError } from "./gl.js";
 import { fetchManifest, fetchWeights, Tensors } from "./loader.js";
-import { Renderer } from "./renderer.js";
+import { makeRenderer } from "./baked.js";
 import { Scheduler } from "./scheduler.js";
 import { FrameTargets, framePng } from "./targets.js";
 import { GpuTimer, meanAlpha, PixelReadback } from "./timing.js";
@@ -157,7 +157,7 @@ export class Viewer extends EventTarget {
   /** Everything on the GPU, from the tensors kept on the CPU: at load and after a lost context. */
   buildGpu() {
     const gl = this.gl;
-    this.renderer = new Renderer(gl, this.manifest, this.tensors, { policyWeights: this.options.policyWeights });
+    this.renderer = makeRenderer(gl, this.manifest, this.tensors, { policyWeights: this.options.policyWeights });
     this.targets = new FrameTargets(gl);
     this.timer = GpuTimer.create(gl, this.options.timer);
     this.readback = new PixelReadback(gl);
@@ -340,7 +340,7 @@ export class Viewer extends EventTarget {
   /** Swaps in new weights (a live bundle's next export); throws, keeping the old ones, where they cannot show. */
   async replaceWeights(m) {
     const tensors = await this.fetchTensors(m);
-    const renderer = new Renderer(this.gl, m, tensors, { policyWeights: this.options.policyWeights });
+    const renderer = makeRenderer(this.gl, m, tensors, { policyWeights: this.options.policyWeights });
     try {
       renderer.program(this.sampler); // a shader that does not compile is found here, not in the loop
     } catch (e) {

@@ -1,0 +1,164 @@
+"""``ppo-nerf export --format baked``: the trained field sampled once into a voxel grid the viewer reads with
+one texel fetch per sample and no field arithmetic (a PlenOctree-style baked grid; docs/web.md says why this
+one).
+
+The grid covers the scene box (bounded scenes only, so far) at
+``resolution``^3 voxels, one RGBA8 texel each, i along x, k along z (flat index ``(i r + j) r + k``):
+
+- an occupied voxel: rgb = the field's colour at its centre averaged over ``directions`` view directions
+  (diffuse), a = q in 1..255, its opacity over one voxel's length, ``1 - exp(-sigma h)``, times 255;
+- an empty voxel (a = 0): r = D, the Chebyshev distance in voxels to the nearest occupied one (capped at
+  255), so a ray skips the (2D - 1)^3 voxels around it that are all empty in one step.
+
+``baked.alpha`` holds each q's opacity over one marching step (float32, 256 entries): the viewer and the
+PyTorch reference (``web/baked_render.py``) read the same numbers, so the step length is no float to agree on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.models import NGPModel
+
+BAKED_KIND = "baked"
+"""``manifest["kind"]`` of a baked bundle (a neural one says "neural", or nothing: bundles before the key)."""
+VOXELS = "baked.voxels"
+ALPHA = "baked.alpha"
+MAX_DISTANCE = 255
+"""Cap of the distance a voxel's r stores (uint8)."""
+
+
+@dataclass
+class BakeConfig:
+    """How the field is sampled into the grid."""
+
+    resolution: int = 128
+    """Voxels per side of the unit cube."""
+    samples_per_voxel: float = 2.0
+    """Marching steps per voxel side (the step is the smallest voxel side / this)."""
+    directions: int = 16
+    """View directions (a Fibonacci sphere) the diffuse colour averages over."""
+    supersample: int = 2
+    """Density points per voxel side, averaged (box-filtered density: thin parts are not missed between centres)."""
+    early_termination: float = 1e-4
+    """Transmittance below which the viewer stops a ray."""
+    chunk: int = 1 << 16
+    """Points per field evaluation while baking."""
+
+
+def fibonacci_directions(n: int) -> torch.Tensor:
+    """n unit vectors spread evenly over the sphere (n, 3)."""
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = math.pi * (1.0 + math.sqrt(5.0)) * i
+    r = (1.0 - z * z).sqrt()
+    return torch.stack([r * phi.cos(), r * phi.sin(), z], -1).float()
+
+
+def voxel_size(model: NGPModel, resolution: int) -> float:
+    """The length of a voxel's smallest side in world units."""
+    return float((model.space.aabb[1] - model.space.aabb[0]).float().min()) / resolution
+
+
+def step_length(model: NGPModel, cfg: BakeConfig) -> float:
+    return float(np.float32(voxel_size(model, cfg.resolution) / cfg.samples_per_voxel))
+
+
+def _candidates(model: NGPModel, r: int) -> torch.Tensor:
+    """Flat indices of the voxels worth evaluating: those in occupied cells of the model's occupancy grid (the
+    cells the neural renderer samples), or every voxel where the model has no grid."""
+    grid = getattr(model.sampler, "grid", model.sampler)
+    binary = getattr(grid, "binary", None)
+    if binary is None:
+        return torch.arange(r ** 3)
+    g = grid.cfg.resolution
+    occ = binary.view(g, g, g)
+    idx = (torch.arange(r) * g) // r  # the grid cell of each voxel's centre along one axis
+    return torch.nonzero(occ[idx][:, idx][:, :, idx].reshape(-1)).squeeze(1)
+
+
+def _unit_points(flat: torch.Tensor, r: int, offset: torch.Tensor) -> torch.Tensor:
+    i, j, k = flat // (r * r), (flat // r) % r, flat % r
+    return (torch.stack([i, j, k], -1).float() + offset) / r
+
+
+@torch.no_grad()
+def _density(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig) -> torch.Tensor:
+    """Mean density over supersample^3 points per voxel."""
+    s = cfg.supersample
+    sub = (torch.stack(torch.meshgrid(*[torch.arange(s)] * 3, indexing="ij"), -1).view(-1, 3).float() + 0.5) / s
+    out = torch.zeros(len(flat))
+    for a in range(0, len(flat), max(cfg.chunk // len(sub), 1)):
+        part = flat[a:a + max(cfg.chunk // len(sub), 1)]
+        u = (_unit_points(part, cfg.resolution, torch.zeros(3))[:, None, :] + sub / cfg.resolution).view(-1, 3)
+        out[a:a + len(part)] = model.field.density(model.space.from_unit(u)).view(len(part), -1).mean(1).cpu()
+    return out
+
+
+@torch.no_grad()
+def _colour(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig) -> torch.Tensor:
+    """The field's colour at each voxel's centre, averaged over the view directions (V, 3)."""
+    dirs = fibonacci_directions(cfg.directions)
+    out = torch.zeros(len(flat), 3)
+    step = max(cfg.chunk // cfg.directions, 1)
+    for a in range(0, len(flat), step):
+        part = flat[a:a + step]
+        x = model.space.from_unit(_unit_points(part, cfg.resolution, torch.full((3,), 0.5)))
+        xs = x[:, None, :].expand(-1, len(dirs), -1).reshape(-1, 3)
+        ds = dirs[None].expand(len(part), -1, -1).reshape(-1, 3)
+        _, rgb = model.field(xs, ds)
+        out[a:a + len(part)] = rgb.view(len(part), len(dirs), 3).mean(1).cpu()
+    return out
+
+
+def chebyshev_distance(occupied: torch.Tensor, cap: int = MAX_DISTANCE) -> torch.Tensor:
+    """uint8 (r, r, r): 0 where occupied, else the Chebyshev distance in voxels to the nearest occupied voxel
+    (at most ``cap``): grown one 3x3x3 dilation at a time."""
+    dist = torch.full(occupied.shape, cap, dtype=torch.int32)
+    dist[occupied] = 0
+    reach = occupied.float()[None, None]
+    for d in range(1, cap):
+        if bool(reach.bool().all()):
+            break
+        grown = F.max_pool3d(reach, 3, stride=1, padding=1)
+        dist[(grown[0, 0] > 0) & (reach[0, 0] == 0)] = d
+        reach = grown
+    return dist.to(torch.uint8)
+
+
+def alpha_table(step: float, voxel: float) -> np.ndarray:
+    """float32 (256,): the opacity over one step of a voxel whose opacity over its side is q / 255."""
+    q = np.arange(256, dtype=np.float64) / 255.0
+    with np.errstate(divide="ignore"):
+        a = 1.0 - np.exp(np.log1p(-q) * (step / voxel))
+    a[255] = 1.0
+    return a.astype(np.float32)
+
+
+@torch.no_grad()
+def bake(model: NGPModel, cfg: BakeConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The voxels (r, r, r, 4) uint8 and the alpha table (256,) float32 of ``model``."""
+    if model.space.unbounded:
+        raise PPONeRFError("--format baked: unbounded scenes are not baked yet (export the neural bundle: --format neural)")
+    model = model.eval()
+    r = cfg.resolution
+    h = voxel_size(model, r)
+    flat = _candidates(model, r)
+    sigma = _density(model, flat, cfg)
+    q = torch.round((1.0 - torch.exp(-sigma * h)).clamp(0, 1) * 255.0).to(torch.uint8)
+    keep = q > 0
+    flat, q = flat[keep], q[keep]
+    rgb = torch.round(_colour(model, flat, cfg).clamp(0, 1) * 255.0).to(torch.uint8)
+    voxels = torch.zeros(r ** 3, 4, dtype=torch.uint8)
+    occupied = torch.zeros(r ** 3, dtype=torch.bool)
+    occupied[flat] = True
+    voxels[:, 0] = chebyshev_distance(occupied.view(r, r, r)).view(-1)
+    voxels[flat, :3] = rgb
+    voxels[flat, 3] = q
+    return voxels.view(r, r, r, 4).numpy(), alpha_table(step_length(model, cfg), h)

@@ -1,0 +1,132 @@
+"""The baked bundle (``web/bake.py`` makes its grid): writing it, reading it back, and its PyTorch reference
+renderer, the one the viewer's baked marching pass (``static/baked.js``) follows step for step.
+
+The march, per ray (bounded scenes): the slab test against the box gives [near, far]; samples sit on the
+lattice ``t_i = near + (i + 0.5) step``; each reads the voxel containing it (nearest, one texel fetch):
+
+- occupied (a > 0): composite ``alpha[a]`` with the voxel's colour front to back, go to i + 1;
+- empty (a = 0, r = D): the voxels within D - 1 of it are all empty, so jump to the first lattice sample past
+  the ray's exit from that box (at least i + 1).
+
+It stops at ``far``, below the transmittance ``early_termination``, or after ``max_steps`` fetches. Samples per
+pixel counts every fetch (empty ones included): that is what the texel budget pays for.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ppo_nerf import __version__
+from ppo_nerf.files import atomic_write_bytes
+from ppo_nerf.models import NGPModel
+
+from .bake import ALPHA, BAKED_KIND, VOXELS, BakeConfig, bake, step_length, voxel_size
+from .bundle import BundleError, read_tensors
+from .export import FORMAT, FORMAT_VERSION, ExportSummary, _camera_section, _check_output, _scene_section, _Writer, \
+    copy_viewer
+
+
+def baked_sections(model: NGPModel, cfg: BakeConfig, w: _Writer) -> tuple[dict, dict]:
+    """The manifest's ``field`` and ``sampler`` sections of a baked bundle, its tensors added to ``w``."""
+    voxels, alpha = bake(model, cfg)
+    w.add(VOXELS, voxels)
+    w.add(ALPHA, alpha)
+    r = cfg.resolution
+    step = step_length(model, cfg)
+    field = {"type": BAKED_KIND, "resolution": r, "voxels": VOXELS, "alpha": ALPHA,
+             "voxel_size": voxel_size(model, r), "directions": cfg.directions, "supersample": cfg.supersample,
+             "layout": "uint8 (r, r, r, 4), flat index (i r + j) r + k, i along x; a > 0: rgb colour, a = "
+                       "255 (1 - exp(-sigma voxel_size)); a = 0: r = Chebyshev distance in voxels to an occupied one",
+             "colour": "the field's colour at the voxel centre, mean over a Fibonacci sphere of directions"}
+    sampler = {"kind": BAKED_KIND, "modes": [BAKED_KIND], "step": step, "max_steps": max_steps(r, cfg.samples_per_voxel),
+               "early_termination": cfg.early_termination, "n_bins": 255,
+               "occupied_fraction": float((voxels[..., 3] > 0).mean()),
+               "march": "t_i = near + (i + 0.5) step; occupied: composite alpha[a]; empty: jump past the box of "
+                        "voxels within D - 1 (web/baked_bundle.py)"}
+    return field, sampler
+
+
+def max_steps(resolution: int, samples_per_voxel: float) -> int:
+    """Fetches a ray may take: every lattice sample along the box's diagonal (an upper bound, for the loop)."""
+    return int(math.ceil(math.sqrt(3.0) * resolution * samples_per_voxel)) + 2
+
+
+def export_baked(model: NGPModel, info: dict, background, output: Path, step: int, source: dict,
+                 cfg: BakeConfig) -> ExportSummary:
+    """Write a baked bundle of ``model`` (manifest ``kind: "baked"``) with the viewer's files."""
+    output = Path(output)
+    _check_output(output)
+    w = _Writer()
+    field, sampler = baked_sections(model, cfg, w)
+    blob = w.blob()
+    manifest = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "kind": BAKED_KIND, "created_by": f"ppo-nerf {__version__}",
+        "precision": "u8", "source": {**source, "step": int(step)}, "live": False,
+        "scene": _scene_section(model, background), "camera": _camera_section(info),
+        "field": field, "sampler": sampler, "tensors": w.tensors,
+        "weights": {"file": "weights.bin", "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()},
+    }
+    output.mkdir(parents=True, exist_ok=True)
+    copy_viewer(output)
+    atomic_write_bytes(output / "weights.bin", blob)
+    atomic_write_bytes(output / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
+    import gzip
+    total = sum(p.stat().st_size for p in output.iterdir() if p.is_file() and not p.name.startswith("."))
+    return ExportSummary(bundle=str(output), total_bytes=total, weights_bytes=len(blob),
+                         weights_gzip_bytes=len(gzip.compress(blob, 6)),
+                         parts={"voxels": w.tensors[VOXELS]["nbytes"], "alpha": w.tensors[ALPHA]["nbytes"]},
+                         modes=[BAKED_KIND], step=int(step), precision="u8")
+
+
+class BakedScene:
+    """A baked bundle in memory: what the reference renderer reads."""
+
+    def __init__(self, manifest: dict, tensors: dict):
+        f, s = manifest["field"], manifest["sampler"]
+        r = f["resolution"]
+        v = tensors.get(f.get("voxels"))
+        a = tensors.get(f.get("alpha"))
+        if v is None or a is None or v.dtype != np.uint8 or list(v.shape) != [r, r, r, 4] or a.shape != (256,):
+            raise BundleError(f"the baked tensors are not uint8 ({r}, {r}, {r}, 4) voxels and a 256-entry alpha table")
+        self.r = r
+        self.voxels = torch.from_numpy(v.reshape(-1, 4).astype(np.int64))
+        self.alpha = torch.from_numpy(a.astype(np.float32))
+        self.aabb = torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32)
+        self.background = torch.tensor(manifest["scene"]["background"], dtype=torch.float32)
+        self.step = float(np.float32(s["step"]))
+        self.max_steps = int(s["max_steps"])
+        self.early_termination = float(s["early_termination"])
+
+
+def load_baked(bundle: Path, verify: bool = True) -> tuple[dict, BakedScene]:
+    """Manifest and scene of a baked bundle; every problem a one-line BundleError naming the file."""
+    from .bundle import read_manifest
+    manifest = read_manifest(bundle)
+    if manifest.get("kind") != BAKED_KIND:
+        raise BundleError(f"{Path(bundle) / 'manifest.json'}: not a baked bundle (kind {manifest.get('kind')!r})")
+    tensors = read_tensors(bundle, manifest, verify)
+    try:
+        return manifest, BakedScene(manifest, tensors)
+    except (KeyError, TypeError, ValueError, BundleError) as e:
+        raise BundleError(f"{Path(bundle) / 'manifest.json'}: inconsistent with weights.bin ({e})") from None
+
+
+def export_baked_run(run_dir: Path, output: Path, cfg: BakeConfig, include_source: bool = False) -> ExportSummary:
+    """Bake the run's latest checkpoint into a baked bundle at ``output``."""
+    from ppo_nerf.errors import PPONeRFError
+    from ppo_nerf.eval.scene_info import read_scene_info
+    from ppo_nerf.pipeline import load_run
+
+    cfg_run, model, step, path = load_run(Path(run_dir), torch.device("cpu"))
+    if not isinstance(model, NGPModel):
+        raise PPONeRFError(f"{run_dir}: only hash-grid runs bake (this run's field is {cfg_run.model.field_type!r})")
+    source = {"method": cfg_run.method, "checkpoint": path.name}
+    if include_source:
+        source["run"] = str(Path(run_dir).resolve())
+    return export_baked(model, read_scene_info(Path(run_dir)), cfg_run.background, Path(output), step, source, cfg)
