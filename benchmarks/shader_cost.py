@@ -49,3 +49,16 @@ def pixel_cost(m: dict, mode: str, spp: float) -> dict:
 
 def at_800x800_60fps(cost: dict) -> dict:
     return {"tmac_per_s": cost["macs"] * PIXELS_800_60 / 1e12, "gfetch_per_s": cost["fetches"] * PIXELS_800_60 / 1e9}
+
+
+BAKED_RAY_MACS = 30
+"""Per pixel of the baked pass: the camera ray (3x3 rotation, normalise) and the slab test (2 x 3 subtract-multiply)."""
+BAKED_STEP_MACS = 24
+"""Per sample of the baked pass, the larger of its two branches: the point (3), unit coordinates (3), voxel
+index (3), then either compositing (alpha times T, 3 colour, opacity, T: 6) or the jump (box bounds 6, exits
+3 subtract + 3 divide, the lattice index 2: 14), plus the loop's t (1)."""
+
+
+def baked_cost(m: dict, spp: float) -> dict:
+    """Per pixel of a baked bundle at ``spp`` fetches per pixel: one RGBA8UI texel per sample, no MLP."""
+    return {"fetches": spp, "macs": BAKED_RAY_MACS + BAKED_STEP_MACS * spp, "policy_weight_reads": 0}
