@@ -68,7 +68,7 @@ def export_baked(model: NGPModel, info: dict, background, output: Path, step: in
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "kind": BAKED_KIND, "created_by": f"ppo-nerf {__version__}",
         "precision": "u8", "source": {**source, "step": int(step)}, "live": False,
-        "scene": _scene_section(model, background), "camera": _camera_section(info),
+        "scene": _scene_section(model, background), "camera": _camera_section(info, model.space.centre.tolist()),
         "field": field, "sampler": sampler, "tensors": w.tensors,
         "weights": {"file": "weights.bin", "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()},
     }

@@ -35,8 +35,8 @@ void main() {
   vec3 C = vec3(0.0);
   int n = 0;
   int i = 0;
-  bool active = far > near;
-  for (int k = 0; k < ${s.max_steps} && active; k++) {
+  bool marching = far > near;
+  for (int k = 0; k < ${s.max_steps} && marching; k++) {
     float t = near + (float(i) + 0.5) * uStep;
     if (!(t < far) || T < ${glslFloat(s.early_termination)}) break;
     vec3 u = clamp((o + d * t - uAabbMin) / uExt, 0.0, 1.0);
@@ -155,10 +155,15 @@ export class BakedRenderer {
 }
 
 /** The renderer the manifest's kind asks for: a baked grid, or the neural field (no kind: bundles before it). */
-export function makeRenderer(gl, manifest, tensors, options) {
-  if (manifest.kind === BAKED_KIND) return new BakedRenderer(gl, manifest, tensors);
-  if (manifest.kind !== undefined && manifest.kind !== "neural") {
+/** Throws where the manifest's bundle kind is not one this viewer reads (before anything else of it is read). */
+export function checkKind(manifest) {
+  if (manifest.kind !== undefined && manifest.kind !== "neural" && manifest.kind !== BAKED_KIND) {
     throw new ViewerError(`manifest.json: bundle kind ${manifest.kind} is not one this viewer reads (neural, baked)`);
   }
+}
+
+export function makeRenderer(gl, manifest, tensors, options) {
+  checkKind(manifest);
+  if (manifest.kind === BAKED_KIND) return new BakedRenderer(gl, manifest, tensors);
   return new Renderer(gl, manifest, tensors, options);
 }

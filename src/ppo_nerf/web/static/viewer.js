@@ -14,7 +14,7 @@
 import { OrbitControls, pinhole } from "./camera.js";
 import { createContext, ViewerError } from "./gl.js";
 import { fetchManifest, fetchWeights, Tensors } from "./loader.js";
-import { makeRenderer } from "./baked.js";
+import { checkKind, makeRenderer } from "./baked.js";
 import { Scheduler } from "./scheduler.js";
 import { FrameTargets, framePng } from "./targets.js";
 import { GpuTimer, meanAlpha, PixelReadback } from "./timing.js";
@@ -113,6 +113,7 @@ export class Viewer extends EventTarget {
   async load() {
     try {
       const m = await fetchManifest(this.bundleUrl);
+      checkKind(m);
       const o = this.options;
       const sampler = o.sampler ?? m.sampler.kind;
       if (!m.sampler.modes.includes(sampler)) {
