@@ -30,6 +30,13 @@ from ppo_nerf.capture.process import ProcessConfig, process_data
 DATA = Path(os.environ.get("PPO_NERF_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
 
 
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").is_file() else []:
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
 def rq(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A (3, 3) = R Q with R upper triangular and Q orthogonal (a QR decomposition of the flipped transpose)."""
     flip = np.flipud(np.eye(3))
@@ -70,6 +77,9 @@ def compare(dataset: Path, calib: dict) -> dict:
     pos = np.linalg.norm(s * got[:, :3, 3] @ r.T + t - want_c, axis=1) / spread
     scale = meta["frames"][0]["w"] / 2736.0
     return {"registered_names": names, "rotation_error_deg": {"max": float(rot.max()), "mean": float(rot.mean())},
+            "per_image": {n: {"rotation_error_deg": float(a), "position_error_share_of_spread": float(b)}
+                          for n, a, b in zip(names, rot, pos)},
+            "within_1_deg_and_2_percent": int(((rot <= 1.0) & (pos <= 0.02)).sum()),
             "position_error_share_of_spread": {"max": float(pos.max()), "mean": float(pos.mean())},
             "spread": "RMS distance of the 13 calibrated camera centres from their centroid",
             "focal_px_at_copy_size": {"recovered": meta["frames"][0]["fl_x"],
@@ -81,12 +91,15 @@ def main(argv=None) -> int:
     ap.add_argument("--max-size", type=int, default=480)
     ap.add_argument("--feature-size", type=int, default=3200)
     ap.add_argument("--max-features", type=int, default=8192)
+    ap.add_argument("--no-guided-matching", dest="guided_matching", action="store_false")
+    ap.add_argument("--min-pose-inliers", type=int, default=50)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     folder = DATA / "buddha"
     with tempfile.TemporaryDirectory() as tmp:
         cfg = ProcessConfig(output=Path(tmp) / "buddha", images=folder / "images", max_size=args.max_size,
-                            feature_size=args.feature_size, max_features=args.max_features)
+                            feature_size=args.feature_size, max_features=args.max_features,
+                            guided_matching=args.guided_matching, min_pose_inliers=args.min_pose_inliers)
         result = process_data(cfg, log=print)
         print(result.summary())
         report = {"command": "flock /tmp/ppo_bench.lock python " + " ".join(sys.argv),
@@ -94,13 +107,16 @@ def main(argv=None) -> int:
                   "registered": len(result.registered), "n_images": result.n_images,
                   "unregistered": result.unregistered, "mean_reprojection_error_px": result.mean_reprojection_error,
                   "seconds": result.seconds, "settings": {"max_size": args.max_size, "feature_size": args.feature_size,
-                                                          "max_features": args.max_features},
+                                                          "max_features": args.max_features,
+                                                          "guided_matching": args.guided_matching,
+                                                          "min_pose_inliers": args.min_pose_inliers},
                   **compare(cfg.output, calibration(folder)),
-                  "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs (shared with other "
+                  "machine": f"{cpu_model()}, {os.cpu_count()} CPUs (shared with other "
                              "developers' jobs; the times may be longer than on an idle machine)"}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n")
-    print(json.dumps({k: report[k] for k in ("registered", "rotation_error_deg", "position_error_share_of_spread")}))
+    print(json.dumps({k: report[k] for k in ("registered", "within_1_deg_and_2_percent", "rotation_error_deg",
+                                             "position_error_share_of_spread")}))
     return 0
 
 

@@ -75,6 +75,25 @@ def test_train_refuses_to_overwrite_a_run(capsys, trained_run, tiny_scene):
     assert {p.name: p.stat().st_mtime for p in (trained_run / "checkpoints").iterdir()} == before
 
 
+def test_train_overwrite_starts_clean(capsys, tiny_scene, tmp_path):
+    """An --overwrite of a run with more steps leaves none of its checkpoints: eval reads the new run's step."""
+    import json
+
+    run = tmp_path / "run"
+    base = ["train", "--data", str(tiny_scene), "--preset", "ngp-uniform", "--device", "cpu", "--output", str(run)]
+    assert run_cli(capsys, *base, "--max-steps", "4", "--checkpoint-seconds", "1e-6")[0] == 0
+    assert len(list((run / "checkpoints").glob("*.ckpt"))) >= 2
+    assert run_cli(capsys, *base, "--max-steps", "2", "--overwrite")[0] == 0
+    assert [p.name for p in (run / "checkpoints").glob("*.ckpt")] == ["step-000000002.ckpt"]
+    assert all(json.loads(line).get("step", 0) <= 2 for line in (run / "train_log.jsonl").read_text().splitlines()
+               if "summary" not in line)
+    out = tmp_path / "eval.json"
+    code, _, err = run_cli(capsys, "eval", "--run", str(run), "--output", str(out), "--device", "cpu",
+                           "--max-views", "1", "--no-images")
+    assert code == 0, err
+    assert json.loads(out.read_text())["step"] == 2
+
+
 @pytest.mark.parametrize("c2w,words", [("1 2 3", "16"), ("a b c d e f g h i j k l m n o p", "16"),
                                        (" ".join(["nan"] * 16), "finite")])
 def test_bad_camera_flags(capsys, trained_run, tmp_path, c2w, words):

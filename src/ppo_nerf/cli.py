@@ -78,6 +78,12 @@ def make_parser() -> argparse.ArgumentParser:
                    help="long side SIFT looks at, at most PX (COLMAP's default 3200)")
     s.add_argument("--max-features", type=_positive_int, default=8192, metavar="N",
                    help="SIFT features kept per image (COLMAP's 8192; fewer: faster matching)")
+    s.add_argument("--no-guided-matching", dest="guided_matching", action="store_false",
+                   help="plain exhaustive matching only (faster; guided matching registers more of photos far "
+                        "apart; the sequential matcher is never guided)")
+    s.add_argument("--min-pose-inliers", type=_positive_int, default=50, metavar="N",
+                   help="matches an image needs to be placed (COLMAP's 30); a photo seen through fewer is left "
+                        "out rather than placed wrong")
     s.add_argument("--camera-per-image", action="store_true",
                    help="one camera (intrinsics) per photo, not one per photo size")
     s.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",

@@ -28,7 +28,7 @@ def cmd_make_scene(args) -> int:
 def cmd_process_data(args) -> int:
     from ppo_nerf.capture.process import ProcessConfig, process_data
 
-    flags = ("output", "images", "video", "frames", "max_size", "feature_size", "max_features", "camera_per_image",
+    flags = ("output", "images", "video", "frames", "max_size", "feature_size", "max_features", "guided_matching", "min_pose_inliers", "camera_per_image",
              "matcher", "min_registered", "overwrite", "seed", "verbose")
     print(process_data(ProcessConfig(**{k: getattr(args, k) for k in flags}), log=print).summary())
     return 0
@@ -115,7 +115,7 @@ def cmd_train(args) -> int:
         preview = LivePreview(out, cfg, host=args.host, port=args.port, every=args.view_every,
                               open_browser=not args.no_browser)
     try:
-        summary = train(cfg, out, on_step=preview, resume=resume)
+        summary = train(cfg, out, on_step=preview, resume=resume, overwrite=bool(args.overwrite))
     finally:
         if preview is not None:
             preview.close()

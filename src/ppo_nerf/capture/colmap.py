@@ -88,7 +88,7 @@ def _quiet(pycolmap, verbose: bool):
 def reconstruct(image_dir: Path, names: list[str], work_dir: Path, matcher: str = "exhaustive", seed: int = 0,
                 num_threads: int = -1, verbose: bool = False, log: Callable[[str], None] | None = None,
                 feature_size: int = FEATURE_SIZE, max_features: int = MAX_FEATURES,
-                per_image: bool = False) -> SfMResult:
+                per_image: bool = False, guided_matching: bool = True, min_pose_inliers: int = 50) -> SfMResult:
     """Runs features, matching and mapping on ``names`` (paths under ``image_dir``, in this order: the
     order the sequential matcher follows) with ``work_dir/database.db``; the largest model goes to
     ``work_dir/sparse/0`` (COLMAP's binary model files). ``w2c`` is empty where no model could be made."""
@@ -117,7 +117,8 @@ def reconstruct(image_dir: Path, names: list[str], work_dir: Path, matcher: str 
         t = time.perf_counter()
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = num_threads
-        say(f"  {matcher} matching")
+        matching.guided_matching = guided_matching
+        say(f"  {matcher} matching{', guided by the two-view geometry' if guided_matching else ''}")
         if matcher == "exhaustive":
             pycolmap.match_exhaustive(db, matching_options=matching)
         else:
@@ -129,6 +130,7 @@ def reconstruct(image_dir: Path, names: list[str], work_dir: Path, matcher: str 
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = num_threads
         options.random_seed = seed
+        options.mapper.abs_pose_min_num_inliers = min_pose_inliers
         options.min_model_size = min(options.min_model_size, len(names))  # COLMAP drops models under 10 images
         say("  incremental mapping")
         models = pycolmap.incremental_mapping(db, image_dir, work_dir / "models", options=options)

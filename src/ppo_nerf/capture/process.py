@@ -71,6 +71,17 @@ class ProcessConfig:
     max_features: int = MAX_FEATURES
     """``--max-features``: SIFT features kept per image (COLMAP's default 8192); fewer makes matching
     faster (its time grows with the square of this) at some risk for photos far apart."""
+    guided_matching: bool = True
+    """Exhaustive matching guided by each pair's two-view geometry (``--no-guided-matching`` turns it
+    off): a second pass finds the matches the first missed along the epipolar lines. On buddha it
+    registers the photos seen from far apart (12 of 13 against 11), at about 33 s more matching for
+    13 photos. Never with ``--matcher sequential``: a video's neighbouring frames overlap enough,
+    and on the blurred frames of tests/test_process_data.py it placed the first frame worse."""
+    min_pose_inliers: int = 50
+    """``--min-pose-inliers``: verified 2D-3D matches an image needs before mapping places it (COLMAP's
+    default is 30). A photo seen by its neighbours through fewer is left out and named rather than
+    placed a few degrees wrong: on buddha, 00060 (42 matches to its best neighbour) lands 1.8 to 3.4
+    degrees off at 30, depending on the seed, and the others follow it in the alignment."""
     camera_per_image: bool = False
     """``--camera-per-image``: one COLMAP camera (intrinsics) per photo; otherwise one per photo size,
     so the same phone held two ways gives two cameras."""
@@ -112,7 +123,8 @@ class ProcessResult:
 
         return {"source": str(cfg.images if cfg.images is not None else cfg.video), "matcher": cfg.matcher,
                 "frames": cfg.frames, "max_size": cfg.max_size, "feature_size": cfg.feature_size,
-                "max_features": cfg.max_features, "camera_per_image": cfg.camera_per_image, "seed": cfg.seed,
+                "max_features": cfg.max_features, "guided_matching": cfg.guided_matching,
+                "min_pose_inliers": cfg.min_pose_inliers, "camera_per_image": cfg.camera_per_image, "seed": cfg.seed,
                 "n_images": self.n_images, "registered": len(self.registered), "unregistered": self.unregistered,
                 "mean_reprojection_error_px": self.mean_reprojection_error,
                 "sizes": [list(s) for s in self.sizes], "cameras": self.n_cameras,
@@ -141,6 +153,8 @@ def check_config(cfg: ProcessConfig) -> None:
         raise PPONeRFError(f"--max-size must be at least 16 pixels, got {cfg.max_size}")
     if cfg.feature_size < 16:
         raise PPONeRFError(f"--feature-size must be at least 16 pixels, got {cfg.feature_size}")
+    if cfg.min_pose_inliers < 3:
+        raise PPONeRFError(f"--min-pose-inliers must be at least 3, got {cfg.min_pose_inliers}")
     if cfg.max_features < 16:
         raise PPONeRFError(f"--max-features must be at least 16, got {cfg.max_features}")
     if cfg.matcher not in MATCHERS:
@@ -169,7 +183,8 @@ def process_data(cfg: ProcessConfig, log: Callable[[str], None] | None = None) -
             raise PPONeRFError(f"{source}: {len(names)} image; structure from motion needs at least 2")
         sfm = reconstruct(tmp / "colmap" / "input", [inputs[n] for n in names], tmp / "colmap", cfg.matcher,
                           cfg.seed, cfg.num_threads, cfg.verbose, log, cfg.feature_size, cfg.max_features,
-                          cfg.camera_per_image)
+                          cfg.camera_per_image, cfg.guided_matching and cfg.matcher == "exhaustive",
+                          cfg.min_pose_inliers)
         registered = [n for n in names if inputs[n] in sfm.w2c]
         _check_registered(cfg, source, names, registered, inputs, sources, sfm, largest_side)
         seconds.update(sfm.seconds)
@@ -281,6 +296,7 @@ def transforms_json(sfm: SfMResult, names: list[str], intrinsics: list[dict], c2
             "registered": len(names), "images": len(names) + len(unregistered), "unregistered": unregistered,
             "mean_reprojection_error_px": sfm.mean_reprojection_error, "points": sfm.n_points,
             "matcher": cfg.matcher, "feature_size": cfg.feature_size, "max_features": cfg.max_features,
+            "guided_matching": cfg.guided_matching, "min_pose_inliers": cfg.min_pose_inliers,
             "mean_camera_distance": CAMERA_RADIUS, "pycolmap": sfm.version,
         },
         "frames": [{"file_path": f"images/{n}", "transform_matrix": m.tolist(), **intr}

@@ -27,6 +27,16 @@ def checkpoint_bytes(model: torch.nn.Module, optimizer: torch.optim.Optimizer) -
     return model_bytes + moments
 
 
+def clear_run(run_dir: Path) -> None:
+    """What an earlier run left in ``run_dir`` (`train --overwrite`): its checkpoints, log, summary and
+    TensorBoard events, so that eval cannot take an old run's later step for the new run's. Called
+    after the folder was found writable; config.json and scene.json are written anew by the run."""
+    run_dir = Path(run_dir)
+    shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)
+    for old in ["train_log.jsonl", "train_summary.json", *(p.name for p in run_dir.glob("events.out.tfevents.*"))]:
+        (run_dir / old).unlink(missing_ok=True)
+
+
 def check_output_folder(run_dir: Path, bytes_per_checkpoint: int, checkpoints: int) -> None:
     """PPONeRFError (one line) where ``run_dir`` cannot be written or its disk lacks room for
     ``checkpoints`` checkpoints (one more than are kept: the newest is written before the oldest goes)."""

@@ -38,7 +38,7 @@ from ppo_nerf.engine import state as train_state
 from ppo_nerf.engine.checkpointer import Checkpointer, resume_point
 from ppo_nerf.engine.optim import budget_progress, lr_scale, make_optimizer, set_lr
 from ppo_nerf.engine.pixels import PixelSampler
-from ppo_nerf.engine.preflight import check_output_folder, checkpoint_bytes
+from ppo_nerf.engine.preflight import check_output_folder, checkpoint_bytes, clear_run
 from ppo_nerf.engine.run_log import NullLog, RunLog
 from ppo_nerf.engine.signals import NAMES, StopRequests
 from ppo_nerf.engine.validation import Validator
@@ -55,12 +55,15 @@ EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}
 
 
 def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
-          on_step: Optional[Callable[[int, Model], None]] = None, resume: bool = False) -> dict:
+          on_step: Optional[Callable[[int, Model], None]] = None, resume: bool = False,
+          overwrite: bool = False) -> dict:
     """Train a model as `cfg` says and save it in `run_dir` (with ``resume``, continue the run there
     from its last good checkpoint). Returns a summary dict; ``summary["stopped_by"]`` says why it ended.
+    ``overwrite``: an earlier run in ``run_dir`` is removed first (after the folder is found writable).
     Under torchrun, every rank calls this; only rank 0 prints and writes."""
     with distributed.session(cfg.device) as (world, device):
-        trainer = Trainer(cfg, Path(run_dir), world, device, quiet or not world.is_main, resume)
+        trainer = Trainer(cfg, Path(run_dir), world, device, quiet or not world.is_main, resume,
+                          overwrite=overwrite and not resume)
         return trainer.run(on_step)
 
 
@@ -85,7 +88,7 @@ class Trainer:
     (``run``), then ``finish``: the last checkpoint, validation and the summary."""
 
     def __init__(self, cfg: RunConfig, run_dir: Path, world: distributed.World, device: torch.device,
-                 quiet: bool, resume: bool):
+                 quiet: bool, resume: bool, overwrite: bool = False):
         torch.manual_seed(cfg.seed)
         self.run_dir, self.world, self.device, self.quiet, self.resume = run_dir, world, device, quiet, resume
         self.say = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
@@ -114,6 +117,8 @@ class Trainer:
         self.step_fn = distributed.field_step(model, self.optimizer, device, world.distributed)
         if world.is_main:
             check_output_folder(run_dir, checkpoint_bytes(model, self.optimizer), cfg.train.keep_checkpoints + 1)
+            if overwrite:
+                clear_run(run_dir)
         session = {"started_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                    "from_step": self.progress.step, "max_steps": cfg.train.max_steps,
                    "max_time": cfg.train.max_time, "resumed": resume, "world_size": world.world_size}
