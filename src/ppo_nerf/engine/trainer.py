@@ -97,7 +97,6 @@ class Trainer:
         cfg, self.box = fit_to_scene(cfg, train_data)
         if cfg.model.field_type == "ngp":  # "auto" saved resolved, so eval and --resume run what training ran
             cfg.model.ngp.precision = resolve_precision(cfg.model.ngp.precision, device)
-            self.say(describe(cfg.model.ngp.precision, device))
         self.model = model = build_model(cfg, self.box).to(device).train()
         self.optimizer = make_optimizer(model, cfg.train)
         self.progress = train_state.Progress(n_rays=cfg.train.initial_rays)
@@ -132,6 +131,8 @@ class Trainer:
                                    chunk=cfg.train.render_chunk) if world.is_main else None
         self.log = RunLog(run_dir) if world.is_main else NullLog()
         self.saver = Checkpointer(cfg.train, self.progress, self.log)
+        if cfg.model.field_type == "ngp":  # in the log, not on stderr: a user's error stays one line there
+            self.log.line({"step": self.progress.step, "precision": describe(cfg.model.ngp.precision, device)})
 
     def train_step(self) -> StepStats:
         """One optimisation step: learning rate, rays, render, loss, backward, Adam, then the grid's

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.models import NGPModel
+from ppo_nerf.rendering import alpha_from_density
 
 BAKED_KIND = "baked"
 """``manifest["kind"]`` of a baked bundle (a neural one says "neural", or nothing: bundles before the key)."""
@@ -151,7 +152,7 @@ def bake(model: NGPModel, cfg: BakeConfig) -> tuple[np.ndarray, np.ndarray]:
     h = voxel_size(model, r)
     flat = _candidates(model, r)
     sigma = _density(model, flat, cfg)
-    q = torch.round((1.0 - torch.exp(-sigma * h)).clamp(0, 1) * 255.0).to(torch.uint8)
+    q = torch.round(alpha_from_density(sigma, h).clamp(0, 1) * 255.0).to(torch.uint8)
     keep = q > 0
     flat, q = flat[keep], q[keep]
     rgb = torch.round(_colour(model, flat, cfg).clamp(0, 1) * 255.0).to(torch.uint8)
