@@ -6,7 +6,7 @@
 
 import { compile, checkCapabilities, uniformBuffer, ViewerError } from "./gl.js";
 import { CAMERA, FULLSCREEN_VS, glslFloat, HEADER } from "./glsl.js";
-import { Renderer } from "./renderer.js";
+import { Renderer, setCameraUniforms } from "./renderer.js";
 
 export const BAKED_KIND = "baked";
 
@@ -120,16 +120,7 @@ export class BakedRenderer {
     gl.bindFramebuffer(gl.FRAMEBUFFER, targets.work.fb);
     gl.viewport(0, 0, cam.width, cam.height);
     gl.useProgram(march.program);
-    gl.uniform1f(u.uRayScale, 1);
-    gl.uniform2f(u.uJitter, opts.jitter[0], opts.jitter[1]);
-    const m = cam.c2w;
-    gl.uniform3f(u.uOrigin, m[3], m[7], m[11]);
-    gl.uniformMatrix3fv(u.uRot, false, [m[0], m[4], m[8], m[1], m[5], m[9], m[2], m[6], m[10]]);
-    gl.uniform4f(u.uIntr, cam.fx, cam.fy, cam.cx, cam.cy);
-    gl.uniform2f(u.uSize, cam.width, cam.height);
-    const [lo, hi] = this.manifest.scene.aabb;
-    gl.uniform3f(u.uAabbMin, lo[0], lo[1], lo[2]);
-    gl.uniform3f(u.uAabbMax, hi[0], hi[1], hi[2]);
+    setCameraUniforms(gl, u, cam, this.manifest.scene.aabb, 1, opts.jitter);
     gl.uniform3fv(u.uExt, this.ext);
     gl.uniform3fv(u.uVoxel, this.voxel);
     gl.uniform1f(u.uStep, this.manifest.sampler.step);

@@ -36,6 +36,21 @@ function tiles(W, out, inp, skip = 0) {
   return buf;
 }
 
+/** The camera uniforms every marching pass reads (glsl.js CAMERA): origin, rotation, intrinsics,
+ * size, the ray scale of a block pass, the sub-pixel jitter and the scene box. */
+export function setCameraUniforms(gl, u, cam, aabb, rayScale, jitter) {
+  gl.uniform1f(u.uRayScale, rayScale);
+  gl.uniform2f(u.uJitter, jitter[0], jitter[1]);
+  const m = cam.c2w; // row-major 4x4
+  gl.uniform3f(u.uOrigin, m[3], m[7], m[11]);
+  gl.uniformMatrix3fv(u.uRot, false, [m[0], m[4], m[8], m[1], m[5], m[9], m[2], m[6], m[10]]);
+  gl.uniform4f(u.uIntr, cam.fx, cam.fy, cam.cx, cam.cy);
+  gl.uniform2f(u.uSize, cam.width, cam.height);
+  const [lo, hi] = aabb;
+  gl.uniform3f(u.uAabbMin, lo[0], lo[1], lo[2]);
+  gl.uniform3f(u.uAabbMax, hi[0], hi[1], hi[2]);
+}
+
 export class Renderer {
   /** options.policyWeights: "auto" (uniform blocks where they fit, else a texture), "uniform" or "texture". */
   constructor(gl, manifest, tensors, options = {}) {
@@ -167,17 +182,7 @@ export class Renderer {
   }
 
   setCamera(u, cam, rayScale, jitter) {
-    const gl = this.gl;
-    gl.uniform1f(u.uRayScale, rayScale);
-    gl.uniform2f(u.uJitter, jitter[0], jitter[1]);
-    const m = cam.c2w; // row-major 4x4
-    gl.uniform3f(u.uOrigin, m[3], m[7], m[11]);
-    gl.uniformMatrix3fv(u.uRot, false, [m[0], m[4], m[8], m[1], m[5], m[9], m[2], m[6], m[10]]);
-    gl.uniform4f(u.uIntr, cam.fx, cam.fy, cam.cx, cam.cy);
-    gl.uniform2f(u.uSize, cam.width, cam.height);
-    const [lo, hi] = this.manifest.scene.aabb;
-    gl.uniform3f(u.uAabbMin, lo[0], lo[1], lo[2]);
-    gl.uniform3f(u.uAabbMax, hi[0], hi[1], hi[2]);
+    setCameraUniforms(this.gl, u, cam, this.manifest.scene.aabb, rayScale, jitter);
   }
 
   /** First policy layer's bias plus its origin columns times Fourier(origin), as the PyTorch float32 path. */
