@@ -48,16 +48,10 @@ def _add_server_args(s: argparse.ArgumentParser) -> None:
     s.add_argument("--no-browser", action="store_true", help="print the viewer URL without opening a browser")
 
 
-def make_parser() -> argparse.ArgumentParser:
-    from ppo_nerf.configs import PRESETS
+DEVICE_HELP = "auto (CUDA where available), cpu or cuda"
 
-    p = argparse.ArgumentParser(prog="ppo-nerf", description="Fast neural view synthesis with a PPO-trained sampler.",
-                                epilog="exit codes: 0 done, 1 failure, 2 user error, 130/143 interrupted "
-                                       "(SIGINT/SIGTERM)")
-    p.add_argument("--debug", action="store_true", help="show the traceback of an error (also PPO_NERF_DEBUG=1)")
-    sub = p.add_subparsers(dest="command", required=True)
-    device_help = "auto (CUDA where available), cpu or cuda"
 
+def _add_make_scene(sub) -> None:
     s = sub.add_parser("make-scene", help="render the built-in procedural scene (Blender format)")
     s.add_argument("--output", required=True, help="folder to write")
     s.add_argument("--resolution", type=_positive_int, default=None, help="image width = height (64; 192 in a room)")
@@ -67,6 +61,8 @@ def make_parser() -> argparse.ArgumentParser:
                    "(instant-ngp format, aabb_scale 4, every 8th of --views a test view): a stand-in for a capture")
     s.set_defaults(func=cmd_make_scene)
 
+
+def _add_process_data(sub) -> None:
     s = sub.add_parser("process-data", help="photos or a video -> poses (COLMAP) -> a dataset (docs/captures.md)")
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", type=Path, help="folder of photos (any sizes and orientations)")
@@ -95,6 +91,10 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--output", type=Path, required=True, help="dataset folder to write (transforms.json, images/)")
     s.set_defaults(func=cmd_process_data)
 
+
+def _add_train(sub) -> None:
+    from ppo_nerf.configs import PRESETS
+
     s = sub.add_parser("train", help="train a preset on a dataset, or continue a run (--resume)")
     s.add_argument("--data", default=None, help="dataset folder (Blender or instant-ngp transforms)")
     s.add_argument("--preset", default=None, choices=sorted(PRESETS), help="method")
@@ -108,7 +108,7 @@ def make_parser() -> argparse.ArgumentParser:
                    help="keep the checkpoints of every N-th step besides the last two")
     s.add_argument("--checkpoint-seconds", type=_nonnegative_float, default=None, metavar="S",
                    help="a checkpoint every S seconds of training besides every 2000 steps (default 60; 0: off)")
-    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--device", default="auto", help=DEVICE_HELP)
     s.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     s.add_argument("--log2-hashmap-size", type=int, choices=range(12, 25), default=None, metavar="12..24",
                    help="log2 of the hash table size T per level (default 19; smaller = smaller web bundle)")
@@ -122,6 +122,8 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--output", default=None, help="run folder")
     s.set_defaults(func=cmd_train)
 
+
+def _add_eval(sub) -> None:
     s = sub.add_parser("eval", help="evaluate a run on a split")
     s.add_argument("--run", required=True, help="run folder")
     s.add_argument("--data", default=None, help="dataset folder (default: the one trained on)")
@@ -129,20 +131,24 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-views", type=_positive_int, default=None, help="evaluate only the first K views")
     s.add_argument("--lpips-net", default="alex", choices=["alex", "vgg", "squeeze"])
     s.add_argument("--no-images", action="store_true", help="do not save renders and error maps")
-    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--device", default="auto", help=DEVICE_HELP)
     s.add_argument("--output", required=True, help="metrics JSON to write")
     s.set_defaults(func=cmd_eval)
 
+
+def _add_samplers(sub) -> None:
     s = sub.add_parser("samplers", help="one trained field rendered with every sampler: samplers.json and Pareto "
                        "fronts (PSNR against samples per ray)")
     s.add_argument("--run", required=True, help="a hash-grid run folder (ngp-occ, ppo-nerf, ...)")
     s.add_argument("--data", default=None, help="dataset folder (default: the one trained on)")
     s.add_argument("--split", default="test")
     s.add_argument("--max-views", type=_positive_int, default=None, help="render only the first K views")
-    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--device", default="auto", help=DEVICE_HELP)
     s.add_argument("--output", required=True, help="folder for samplers.json and pareto.png")
     s.set_defaults(func=cmd_samplers)
 
+
+def _add_render(sub) -> None:
     s = sub.add_parser("render", help="render an orbit video or one image")
     s.add_argument("--run", required=True, help="run folder")
     s.add_argument("--output", required=True, help="FILE.mp4 (orbit) or FILE.png (one camera)")
@@ -152,9 +158,11 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--fovx", type=_positive_float, default=None, help="horizontal field of view in radians")
     s.add_argument("--frames", type=_positive_int, default=60, help="frames of the orbit video")
     s.add_argument("--fps", type=_positive_int, default=24)
-    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--device", default="auto", help=DEVICE_HELP)
     s.set_defaults(func=cmd_render)
 
+
+def _add_export(sub) -> None:
     s = sub.add_parser("export", help="write a web bundle (manifest.json, weights.bin, viewer) for a run")
     s.add_argument("--run", required=True, help="run folder (a hash-grid preset)")
     s.add_argument("--output", required=True, help="bundle folder to write (new, empty or an older bundle)")
@@ -171,12 +179,18 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--bake-resolution", type=_positive_int, default=128, help="voxels per side of a baked bundle")
     s.set_defaults(func=cmd_export)
 
+
+def _add_view(sub) -> None:
     s = sub.add_parser("view", help="serve a web bundle (or a run, exported first) and print its URL")
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--bundle", help="bundle folder made by `ppo-nerf export`")
     src.add_argument("--run", help="run folder: exported to RUN/bundle first (again when a newer checkpoint exists)")
     _add_server_args(s)
     s.set_defaults(func=cmd_view)
+
+
+def _add_bench(sub) -> None:
+    from ppo_nerf.configs import PRESETS
 
     s = sub.add_parser("bench", help="train and evaluate presets side by side; tables and figures")
     s.add_argument("--data", required=True, help="dataset folder (Blender or instant-ngp transforms)")
@@ -187,7 +201,7 @@ def make_parser() -> argparse.ArgumentParser:
     budget.add_argument("--max-time", type=_positive_float, default=None, help="training seconds per preset")
     budget.add_argument("--max-steps", type=_positive_int, default=None, help="training steps per preset")
     s.add_argument("--eval-views", type=_positive_int, default=None, help="evaluate only the first K test views")
-    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--device", default="auto", help=DEVICE_HELP)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-figures", action="store_true", help="write results.json and results.md only")
     s.add_argument("--nproc", type=_positive_int, default=1,
@@ -195,15 +209,37 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--output", required=True, help="folder for results.json, results.md, figures/ and runs/")
     s.set_defaults(func=cmd_bench)
 
+
+def _add_demo(sub) -> None:
+    from ppo_nerf.configs import PRESETS
+
     s = sub.add_parser("demo", help="make a scene, train, evaluate and render, end to end")
     s.add_argument("--output", default="outputs/demo", help="folder for everything the demo writes")
     s.add_argument("--preset", default="ppo-nerf", choices=sorted(PRESETS), help="method (default: ppo-nerf)")
     s.add_argument("--max-time", type=_positive_float, default=120.0, help="training seconds")
     s.add_argument("--resolution", type=_positive_int, default=64)
-    s.add_argument("--device", default="auto", help=device_help)
+    s.add_argument("--device", default="auto", help=DEVICE_HELP)
     s.add_argument("--no-view", action="store_true", help="do not serve the viewer at the end")
     _add_server_args(s)
     s.set_defaults(func=cmd_demo)
+
+
+def make_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ppo-nerf", description="Fast neural view synthesis with a PPO-trained sampler.",
+                                epilog="exit codes: 0 done, 1 failure, 2 user error, 130/143 interrupted "
+                                       "(SIGINT/SIGTERM)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error (also PPO_NERF_DEBUG=1)")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_make_scene(sub)
+    _add_process_data(sub)
+    _add_train(sub)
+    _add_eval(sub)
+    _add_samplers(sub)
+    _add_render(sub)
+    _add_export(sub)
+    _add_view(sub)
+    _add_bench(sub)
+    _add_demo(sub)
     return p
 
 
