@@ -33,6 +33,15 @@ def results_markdown(results: dict) -> str:
     recs = results["presets"]
     ref_name = results.get("reference_preset")
     ref = next((r for r in recs if r["preset"] == ref_name), None)
+    out = _facts(results, recs)
+    out += _table2(recs, ref, ref_name, results["paper"])
+    out += _table3(recs, results["paper"])
+    out += _convergence(results, recs)
+    return "\n".join(out) + "\n"
+
+
+def _facts(results: dict, recs: list[dict]) -> list[str]:
+    """The opening lines: presets, data, budget, device, test views, machine, commit and command."""
     m, d, b = results["machine"], results["device"], results["budget"]
     budget = (f"{b['max_time']:g} s of training" if b.get("max_time") is not None else
               f"{b['max_steps']} steps" if b.get("max_steps") is not None else "each preset's default steps")
@@ -42,23 +51,26 @@ def results_markdown(results: dict) -> str:
     dev_text = d.get("cuda_device") or m.get("cpu_model") or m.get("processor")
     views = sorted({r["eval_views"] for r in recs if r.get("eval_views") is not None})
     split_views = sorted({r["eval_views_in_split"] for r in recs if r.get("eval_views_in_split") is not None})
-    kinds = sorted({memory_kind_text(r.get("train_peak_memory_kind")) for r in recs if r.get("train_peak_memory_kind")})
-    out = ["# ppo-nerf bench", "",
-           f"{len(recs)} preset{'s' if len(recs) != 1 else ''} on `{results['data']}` (downscale {results['downscale']}), {budget} each, "
-           f"device `{d['resolved']}` ({dev_text}); test metrics over "
-           f"{', '.join(map(str, views)) or '-'} of {', '.join(map(str, split_views)) or '-'} test views.",
-           "",
-           f"Machine: {m['platform']}, {m.get('cpu_count')} CPUs, torch {results['torch']} "
-           f"({m.get('torch_threads')} threads); commit {git.get('commit', 'unknown')}"
-           + (" (with uncommitted changes)" if git.get("dirty") else "") + ".",
-           "", "Command:", "", "```", results["command"], "```", ""]
+    return ["# ppo-nerf bench", "",
+            f"{len(recs)} preset{'s' if len(recs) != 1 else ''} on `{results['data']}` (downscale {results['downscale']}), {budget} each, "
+            f"device `{d['resolved']}` ({dev_text}); test metrics over "
+            f"{', '.join(map(str, views)) or '-'} of {', '.join(map(str, split_views)) or '-'} test views.",
+            "",
+            f"Machine: {m['platform']}, {m.get('cpu_count')} CPUs, torch {results['torch']} "
+            f"({m.get('torch_threads')} threads); commit {git.get('commit', 'unknown')}"
+            + (" (with uncommitted changes)" if git.get("dirty") else "") + ".",
+            "", "Command:", "", "```", results["command"], "```", ""]
 
-    out += ["## Table 2: training time, rendering time, memory", "",
-            f"Changes are against `{ref_name}`. Training time is the trainer's own clock (data loading "
-            f"excluded); rendering is the median seconds per test image; memory is the training process's peak "
-            f"({', '.join(kinds) or '-'}); the evaluation process's peak is beside it.", "",
-            "| method | training | change | rendering (s/image) | change | memory (MiB) | change | eval memory (MiB) |",
-            "|---|---|---|---|---|---|---|---|"]
+
+def _table2(recs: list[dict], ref: Optional[dict], ref_name: Optional[str], p: dict) -> list[str]:
+    """Table 2: training time, rendering time and memory, changes against ``ref``, the paper's rows."""
+    kinds = sorted({memory_kind_text(r.get("train_peak_memory_kind")) for r in recs if r.get("train_peak_memory_kind")})
+    out = ["## Table 2: training time, rendering time, memory", "",
+           f"Changes are against `{ref_name}`. Training time is the trainer's own clock (data loading "
+           f"excluded); rendering is the median seconds per test image; memory is the training process's peak "
+           f"({', '.join(kinds) or '-'}); the evaluation process's peak is beside it.", "",
+           "| method | training | change | rendering (s/image) | change | memory (MiB) | change | eval memory (MiB) |",
+           "|---|---|---|---|---|---|---|---|"]
     for r in recs:
         if r.get("error") and r.get("train_seconds") is None:
             out.append(f"| {r['preset']} | failed: {r['error'][:60]} | | | | | | |")
@@ -72,15 +84,19 @@ def results_markdown(results: dict) -> str:
             f"{fmt(r['train_peak_memory_mb'], ',.0f')} | "
             f"{'-' if r is ref else _change(r['train_peak_memory_mb'], rr and rr['train_peak_memory_mb'])} | "
             f"{fmt(r['eval_peak_memory_mb'], ',.0f')} |")
-    p = results["paper"]
     pn, pp, pc = p["nerf"], p["ppo-nerf"], p["change_percent"]
     out += [f"| {pn['label']} | {pn['train_hours']} h | - | {pn['render_seconds']} | - | {pn['vram_mib']:,} | - | |",
             f"| {pp['label']} | {pp['train_hours']} h | {pc['train']:+.1f}% | {pp['render_seconds']} | "
             f"{pc['render']:+.1f}% | {pp['vram_mib']:,} | {pc['vram']:+.1f}% | |",
             "", f"Paper rows: {p['source']}; its memory is GPU VRAM.", ""]
+    return out
 
-    out += ["## Table 3: rendering quality on the test split", "",
-            "| method | PSNR (dB) | SSIM | LPIPS | samples/ray |", "|---|---|---|---|---|"]
+
+def _table3(recs: list[dict], p: dict) -> list[str]:
+    """Table 3: PSNR, SSIM, LPIPS and samples per ray, the paper's rows, why LPIPS is missing."""
+    pn, pp = p["nerf"], p["ppo-nerf"]
+    out = ["## Table 3: rendering quality on the test split", "",
+           "| method | PSNR (dB) | SSIM | LPIPS | samples/ray |", "|---|---|---|---|---|"]
     reasons = set()
     for r in recs:
         if r.get("test_psnr") is None:
@@ -94,13 +110,17 @@ def results_markdown(results: dict) -> str:
             f"| {pp['label']} | {pp['psnr']:.2f} | {pp['ssim']:.4f} | {pp['lpips']:.4f} | - |", ""]
     if reasons:
         out += ["LPIPS n/a: " + "; ".join(sorted(reasons)), ""]
+    return out
 
-    out += ["## Convergence and throughput", "",
-            "Seconds of training until the validation PSNR (fixed 4096 validation pixels) first reached each "
-            "level; `-` where it did not within the budget.", "",
-            "| method | steps | train rays/s | " + " | ".join(f"to {lv} dB" for lv in PSNR_LEVELS)
-            + " | final val PSNR | wall (s, with start-up) |",
-            "|---|---|---|" + "---|" * len(PSNR_LEVELS) + "---|---|"]
+
+def _convergence(results: dict, recs: list[dict]) -> list[str]:
+    """Seconds to each PSNR level, throughput, failures and figures."""
+    out = ["## Convergence and throughput", "",
+           "Seconds of training until the validation PSNR (fixed 4096 validation pixels) first reached each "
+           "level; `-` where it did not within the budget.", "",
+           "| method | steps | train rays/s | " + " | ".join(f"to {lv} dB" for lv in PSNR_LEVELS)
+           + " | final val PSNR | wall (s, with start-up) |",
+           "|---|---|---|" + "---|" * len(PSNR_LEVELS) + "---|---|"]
     for r in recs:
         if r.get("train_seconds") is None:
             out.append(f"| {r['preset']} | failed |" + " |" * (len(PSNR_LEVELS) + 3))
@@ -116,4 +136,4 @@ def results_markdown(results: dict) -> str:
         out += ["", "## Figures", ""] + [f"- `figures/{Path(f).name}`" for f in results["figures"]]
     elif results.get("figures_skipped"):
         out += ["", f"Figures skipped: {results['figures_skipped']}"]
-    return "\n".join(out) + "\n"
+    return out
