@@ -26,11 +26,11 @@ PAUSE = 0.4
 """How long the test hook holds each checkpoint write between its temporary and the rename."""
 
 
-def _launch(run: Path, err: Path) -> subprocess.Popen:
+def _launch(run: Path, err: Path, pause: float = PAUSE) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "ppo_nerf", "train", "--resume", str(run), "--device", "cpu",
            "--checkpoint-seconds", str(INTERVAL)]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(err, "w"),
-                            env={**os.environ, PAUSE_ENV: str(PAUSE), "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, PAUSE_ENV: str(pause), "PYTHONUNBUFFERED": "1"})
 
 
 def _log(run: Path) -> list[dict]:
@@ -115,8 +115,10 @@ def test_sigkill_at_random_moments_loses_at_most_one_interval(tiny_scene, tmp_pa
             assert not cut_write.exists() or step == start_step  # the next save removed it
 
     resumed_from.append(_newest(run)[0])
-    proc = _launch(run, tmp_path / "last.err")
-    assert proc.wait(timeout=120) == 0, (tmp_path / "last.err").read_text()
+    # The last session runs to the budget without the held writes: on a loaded machine a write held
+    # 0.4 s of every 1 s interval makes the run crawl, and that session is killed by nothing.
+    proc = _launch(run, tmp_path / "last.err", pause=0.0)
+    assert proc.wait(timeout=300) == 0, (tmp_path / "last.err").read_text()
     assert _newest(run)[0] == STEPS and not unfinished_writes(run)
     assert sorted(p.name for p in (run / "checkpoints").glob("*.json")) == sorted(
         sidecar_path(p).name for p in list_checkpoints(run))
