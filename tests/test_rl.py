@@ -162,3 +162,74 @@ def test_separate_clip_needs_the_critic():
                         torch.ones(2, 4, dtype=torch.bool), torch.ones(2, 4), torch.zeros(2), torch.zeros(2))
         ppo_update(pol.actor, pol.critic, list(pol.parameters()), torch.optim.SGD(pol.parameters(), lr=0.1), batch,
                    PPOConfig(separate_clip=True))
+
+
+def test_composite_from_each_is_the_back_to_front_recurrence():
+    """The log-step scan equals the K-step loop it replaces, opaque intervals and K = 192 included."""
+    from ppo_nerf.rl.counterfactual import composite_from_each
+
+    torch.manual_seed(2)
+    r, k = 5, 192
+    alphas = torch.rand(r, k) ** 4
+    alphas[:, 50] = 1.0  # a fully opaque interval: what lies behind it must not leak through
+    emitted = alphas[..., None] * torch.rand(r, k, 3)
+    bg = torch.rand(r, 3)
+    g, expected = bg, torch.empty(r, k, 3)
+    for i in range(k - 1, -1, -1):
+        g = emitted[:, i] + (1 - alphas[:, i, None]) * g
+        expected[:, i] = g
+    got = composite_from_each(1 - alphas, emitted, bg)
+    assert torch.allclose(got, expected, atol=1e-5)
+    assert torch.equal(got[:, :51], composite_from_each(1 - alphas[:, :51], emitted[:, :51], torch.rand(r, 3)))
+
+
+def test_flip_rewards_with_one_background_colour_and_opaque_intervals():
+    torch.manual_seed(3)
+    r, k = 4, 40
+    alphas = torch.rand(r, k) ** 2
+    alphas[:, 7] = 1.0
+    rgbs, mask, target = torch.rand(r, k, 3), torch.rand(r, k) < 0.6, torch.rand(r, 3)
+    bg = torch.tensor([1.0, 1.0, 1.0])
+    fn = lambda m, s: additive_reward(m, s, cost=3.0)  # noqa: E731
+    a, b = flip_rewards(alphas, rgbs, mask, bg, target, fn, k)
+    ra, rb = flip_rewards_reference(alphas, rgbs, mask, bg.expand(r, 3), target, fn, k)
+    assert torch.allclose(a, ra, atol=1e-4) and torch.allclose(b, rb, atol=1e-4)
+
+
+@pytest.mark.parametrize("center", [False, True])
+def test_closed_form_ppo_gradients_equal_autograd(center):
+    """``ppo_loss_grad`` is the fast path of ``ppo_loss``: the same loss terms and the same gradients
+    with respect to logits and values, with bits clipped on both sides and invalid bits."""
+    from ppo_nerf.rl.ppo import normalized_advantages, ppo_loss, ppo_loss_grad
+
+    torch.manual_seed(4)
+    b, k = 12, 16
+    logits = (torch.randn(b, k) * 2).requires_grad_()
+    values = torch.randn(b).requires_grad_()
+    bits = torch.rand(b, k) < 0.5
+    old = bernoulli_log_prob(logits.detach() + torch.randn(b, k) * 0.4, bits)  # ratios well outside 1 +- 0.2
+    m = (torch.rand(b, k) < 0.8).float()
+    adv = normalized_advantages(torch.randn(b, k), m, m.sum(), center)
+    returns = torch.randn(b)
+    cfg = PPOConfig(entropy_coef=0.05, value_coef=0.7)
+    ref = ppo_loss(logits, values, bits, old, adv, returns, m, cfg)
+    g_logits, g_values = torch.autograd.grad(ref.loss, [logits, values])
+    terms, fast_logits, fast_values = ppo_loss_grad(logits.detach(), values.detach(), bits, old, adv, returns, m, cfg)
+    ratio = (bernoulli_log_prob(logits, bits) - old).exp()
+    assert ((ratio - 1).abs() > cfg.clip).float().mean() > 0.2  # the clipped branch is exercised
+    for a, r in zip(terms, ref):
+        assert torch.allclose(a, r.detach(), atol=1e-6)
+    assert torch.allclose(fast_logits, g_logits, atol=1e-7) and torch.allclose(fast_values, g_values, atol=1e-7)
+
+
+def test_normalized_advantages_equal_the_masked_std():
+    from ppo_nerf.rl.ppo import normalized_advantages
+
+    adv, valid = torch.randn(6, 9), torch.rand(6, 9) < 0.5
+    m = valid.float()
+    va = adv[valid]
+    assert torch.allclose(normalized_advantages(adv, m, m.sum(), False), adv / (va.std() + 1e-8), atol=1e-6)
+    assert torch.allclose(normalized_advantages(adv, m, m.sum(), True), (adv - va.mean()) / (va.std() + 1e-8), atol=1e-6)
+    one = torch.zeros(6, 9)
+    one[0, 0] = 1.0
+    assert torch.equal(normalized_advantages(adv, one, one.sum(), True), adv)  # fewer than two valid: unchanged

@@ -107,8 +107,8 @@ def test_early_termination_drops_exactly_the_samples_behind_low_transmittance():
 
     r = rays(32)
     starts, ends = uniform_bins(r, 192, False)
-    samples = pack_dense(starts, ends, torch.ones_like(starts, dtype=torch.bool))
-    kept = terminate_early(samples, r, _sphere, 1e-2)
+    everything = torch.ones_like(starts, dtype=torch.bool)
+    kept = pack_dense(starts, ends, terminate_early(r, starts, ends, everything, _sphere, 1e-2))
     # the dense reference's transmittance in front of each interval: T_i = prod_{j<i} (1 - alpha_j)
     sig = _sphere(r.midpoints(starts, ends).reshape(-1, 3)).view_as(starts)
     ref = render_dense_reference(starts, ends, sig, torch.zeros(*starts.shape, 3), torch.ones_like(starts, dtype=torch.bool),
@@ -127,13 +127,14 @@ def test_early_termination_among_some_rays_leaves_the_others_whole():
 
     r = rays(32)
     starts, ends = uniform_bins(r, 192, False)
-    samples = pack_dense(starts, ends, torch.ones_like(starts, dtype=torch.bool))
+    keep = torch.ones_like(starts, dtype=torch.bool)
     among = torch.arange(len(r)) % 2 == 0
-    everywhere = torch.bincount(terminate_early(samples, r, _sphere, 1e-2).ray_indices, minlength=len(r))
-    some = torch.bincount(terminate_early(samples, r, _sphere, 1e-2, among=among).ray_indices, minlength=len(r))
+    everywhere = terminate_early(r, starts, ends, keep, _sphere, 1e-2).sum(1)
+    some = terminate_early(r, starts, ends, keep, _sphere, 1e-2, among=among).sum(1)
     assert torch.equal(some[among], everywhere[among])
     assert (some[~among] == 192).all()
-    assert terminate_early(samples, r, _sphere, 0.0) is samples and terminate_early(samples, r, None, 1e-2) is samples
+    assert terminate_early(r, starts, ends, keep, _sphere, 0.0) is keep
+    assert terminate_early(r, starts, ends, keep, None, 1e-2) is keep
 
 
 def test_early_termination_evaluates_nothing_behind_an_opaque_surface():
@@ -143,13 +144,13 @@ def test_early_termination_evaluates_nothing_behind_an_opaque_surface():
 
     r = rays(32)
     starts, ends = uniform_bins(r, 192, False)
-    samples = pack_dense(starts, ends, torch.ones_like(starts, dtype=torch.bool))
+    keep = torch.ones_like(starts, dtype=torch.bool)
     asked = []
 
     def density(x):
         asked.append(len(x))
         return _sphere(x)
 
-    kept = terminate_early(samples, r, density, 1e-2)
-    assert sum(asked) < 0.75 * len(samples)  # the sphere's far side and the space behind it
+    kept = pack_dense(starts, ends, terminate_early(r, starts, ends, keep, density, 1e-2))
+    assert sum(asked) < 0.75 * keep.sum()  # the sphere's far side and the space behind it
     assert sum(asked) >= len(kept)

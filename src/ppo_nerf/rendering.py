@@ -19,7 +19,7 @@ from typing import Callable, Optional
 
 import torch
 
-from ppo_nerf.rays import RayBundle, RaySamples
+from ppo_nerf.rays import RayBundle, RaySamples, points_along
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # world positions (N, 3) -> sigma (N,)
 
@@ -35,9 +35,16 @@ def alpha_from_density(sigma: torch.Tensor, delta: torch.Tensor) -> torch.Tensor
 
 
 # ---------------------------------------------------------------- packed samples
+def ray_counts(ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
+    """Samples of each ray (R,) long: a scatter of known size (``bincount`` would size its output
+    from the data, a host sync)."""
+    return torch.zeros(n_rays, dtype=torch.long, device=ray_indices.device).scatter_add_(
+        0, ray_indices, torch.ones_like(ray_indices))
+
+
 def ray_offsets(ray_indices: torch.Tensor, n_rays: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Start offset and count of each ray's samples in a packed, ray-sorted array: (R,), (R,)."""
-    counts = torch.bincount(ray_indices, minlength=n_rays)
+    counts = ray_counts(ray_indices, n_rays)
     starts = torch.cumsum(counts, 0) - counts
     return starts, counts
 
@@ -90,54 +97,53 @@ def volume_render(samples: RaySamples, sigmas: torch.Tensor, rgbs: torch.Tensor,
     t_mid = 0.5 * (samples.t_starts + samples.t_ends)
     depth = accumulate(weights * t_mid, samples.ray_indices, n) / opacity.clamp_min(1e-10)
     rgb = rgb + (1.0 - opacity)[:, None] * background
-    samples_per_ray = torch.bincount(samples.ray_indices, minlength=n)
+    samples_per_ray = ray_counts(samples.ray_indices, n)
     return {"rgb": rgb, "opacity": opacity, "depth": depth, "weights": weights,
             "samples_per_ray": samples_per_ray}
 
 
-def terminate_early(samples: RaySamples, rays: RayBundle, density_fn: Optional[DensityFn], threshold: float,
-                    among: Optional[torch.Tensor] = None, first_slice: int = 8) -> RaySamples:
-    """Early ray termination (Instant-NGP; nerfacc's ``render_visibility_from_density``): drop every
-    sample whose transmittance in front of it is below ``threshold``, as it could add at most that
-    much to the pixel.
+def terminate_early(rays: RayBundle, starts: torch.Tensor, ends: torch.Tensor, keep: torch.Tensor,
+                    density_fn: Optional[DensityFn], threshold: float, among: Optional[torch.Tensor] = None,
+                    first_slice: int = 8) -> torch.Tensor:
+    """Early ray termination (Instant-NGP; nerfacc's ``render_visibility_from_density``): of the kept
+    intervals of dense (R, K) ``starts``/``ends``/``keep``, drop every one whose transmittance in front
+    of it is below ``threshold``, as it could add at most that much to the pixel. Returns the new
+    (R, K) mask (the caller packs it).
 
-    The density is evaluated front to back in slices of each ray's samples (``first_slice`` of them,
-    then twice as many each round), and a ray whose transmittance has fallen below ``threshold`` is
-    not evaluated further: what lies behind an opaque surface (the far side of an object, the space
-    behind a wall) costs no density evaluation. The samples kept are those of one pass over them all.
+    The density is evaluated front to back in slices of each ray's kept intervals (``first_slice`` of
+    them, then twice as many each round), and a ray whose transmittance has fallen below
+    ``threshold`` is not evaluated further: what lies behind an opaque surface (the far side of an
+    object, the space behind a wall) costs no density evaluation. The intervals kept are those of one
+    pass over them all. A round costs one host sync (its ``nonzero``), and there are at most
+    log2(K / first_slice + 1) rounds, however many samples there are.
 
     ``among`` (R,) bool limits it to some rays (the PPO sampler's exploration rays); the others keep
-    all their samples. ``threshold <= 0`` or no ``density_fn`` keeps everything.
+    their mask. ``threshold <= 0`` or no ``density_fn`` returns ``keep`` itself.
     """
-    if threshold <= 0 or density_fn is None or len(samples) == 0:
-        return samples
-    n = samples.n_rays
-    sel = torch.ones(len(samples), dtype=torch.bool, device=samples.ray_indices.device) if among is None \
-        else among[samples.ray_indices]  # (S,)
-    if not sel.any():
-        return samples
-    offsets, _ = ray_offsets(samples.ray_indices, n)
-    rank = torch.arange(len(samples), device=sel.device) - offsets[samples.ray_indices]  # (S,) place on its ray
-    depth = torch.zeros(n, dtype=torch.float64, device=sel.device)  # optical depth of each ray so far
-    alive = torch.ones(n, dtype=torch.bool, device=sel.device)
-    keep = torch.ones(len(samples), dtype=torch.bool, device=sel.device)
-    evaluated = ~sel
+    if threshold <= 0 or density_fn is None:
+        return keep
+    n, k = keep.shape
+    keep = keep & (ends > starts)
+    sel = keep if among is None else keep & among[:, None]  # (R, K) the intervals to decide
+    rank = torch.cumsum(keep, 1) - 1  # (R, K) place of each kept interval on its ray
+    depth = torch.zeros(n, dtype=torch.float64, device=keep.device)  # optical depth of each ray so far
+    alive = torch.ones(n, dtype=torch.bool, device=keep.device)
+    visible = keep & ~sel  # what is not decided stays; what is decided and never evaluated goes
     lo, width = 0, first_slice
-    while True:
-        part = sel & (rank >= lo) & (rank < lo + width) & alive[samples.ray_indices]
-        idx = part.nonzero(as_tuple=True)[0]
-        if len(idx) == 0:
+    while lo < k:
+        part = sel & (rank >= lo) & (rank < lo + width) & alive[:, None]
+        ray_idx, bin_idx = part.nonzero(as_tuple=True)  # the round's one host sync
+        if len(ray_idx) == 0:
             break
-        sub = samples.select(part)
-        sigma_delta = (density_fn(sub.positions(rays)) * (sub.t_ends - sub.t_starts)).double()
-        before = depth[sub.ray_indices] + exclusive_segment_cumsum(sigma_delta, sub.ray_indices, n)
-        keep[idx[torch.exp(-before) < threshold]] = False
-        depth = depth + accumulate(sigma_delta, sub.ray_indices, n)
+        t0, t1 = starts[ray_idx, bin_idx], ends[ray_idx, bin_idx]
+        x = points_along(rays.origins[ray_idx], rays.directions[ray_idx], 0.5 * (t0 + t1))
+        sigma_delta = (density_fn(x) * (t1 - t0)).double()
+        before = depth[ray_idx] + exclusive_segment_cumsum(sigma_delta, ray_idx, n)
+        visible[ray_idx, bin_idx] = torch.exp(-before) >= threshold
+        depth = depth + accumulate(sigma_delta, ray_idx, n)
         alive = torch.exp(-depth) >= threshold
-        evaluated[idx] = True
         lo, width = lo + width, 2 * width
-    keep &= evaluated  # the rest lies behind a ray's termination
-    return samples.select(keep)
+    return visible
 
 
 # ---------------------------------------------------------------- dense (R, K) intervals

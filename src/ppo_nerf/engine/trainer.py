@@ -80,7 +80,8 @@ class StepStats:
     n_rays: int
     """Rays in the step's batch."""
     hooks: dict
-    """What the occupancy grid's refresh and the agent's update logged."""
+    """What the occupancy grid's refresh and the agent's update logged (0-dim tensors stay on the
+    device until a log line reads them)."""
 
 
 class Trainer:
@@ -146,11 +147,14 @@ class Trainer:
         target = composite(rgba, bg)
         loss, out = self.step_fn(rays, bg, target, progress)  # under DDP the backward all-reduces the gradients
         opt.zero_grad(set_to_none=True)
-        loss_finite = bool(torch.isfinite(loss))
         # A non-finite loss is backpropagated all the same: under DDP every rank must join the
         # all-reduce, and the mean gradient is then non-finite on every rank, which skips alike.
         loss.backward()
-        finite = loss_finite and _gradients_finite(opt)
+        # The step's one host read: loss, gradients' largest magnitude and samples, together.
+        loss_value, grad_max, n_samples = torch.stack([
+            loss.detach().double(), _gradient_max_abs(opt), out["samples_per_ray"].sum().double()]).tolist()
+        loss_finite = math.isfinite(loss_value)
+        finite = loss_finite and math.isfinite(grad_max)
         hooks: dict = {}
         if finite:
             opt.step()
@@ -164,7 +168,7 @@ class Trainer:
             opt.zero_grad(set_to_none=True)
             p.skipped_steps += 1
         loss_value, loss_finite, n_samples, step_rays = distributed.global_step_stats(
-            float(loss.detach()), loss_finite, int(out["samples_per_ray"].sum()), p.n_rays)
+            loss_value, loss_finite, int(n_samples), p.n_rays)
         p.rays_seen += step_rays
         # Keep the samples per step (per rank) near the target: this bounds time and memory per step.
         ratio = tc.target_samples_per_step * self.world.world_size / max(n_samples, 1)
@@ -230,7 +234,7 @@ class Trainer:
     def _log_line(self, window: "_Window", st: StepStats, bar, val: dict) -> "_Window":
         p = self.progress
         rec = {"step": p.step, "time": self.clock(), **window.record(), "lr": self.optimizer.param_groups[0]["lr"],
-               "n_rays": p.n_rays, "skipped_steps": p.skipped_steps, **st.hooks}
+               "n_rays": p.n_rays, "skipped_steps": p.skipped_steps, **_host_values(st.hooks)}
         self.log.scalars(rec, p.step)
         self.log.line(rec)
         bar.set_postfix(step=p.step, psnr=f"{rec['psnr']:.2f}", spr=f"{rec['samples_per_ray']:.1f}",
@@ -287,13 +291,22 @@ class Trainer:
                   f"{summary['checkpoint_seconds']:.1f} s, {100 * summary['checkpoint_share']:.1f} % of the training)")
 
 
-def _gradients_finite(optimizer: torch.optim.Optimizer) -> bool:
-    """Whether every gradient is finite: one max-abs reduction per tensor, a single read of the
-    gradients (Adam's step reads them three times)."""
+def _gradient_max_abs(optimizer: torch.optim.Optimizer) -> torch.Tensor:
+    """The largest gradient magnitude, () float64 (inf or nan where any gradient is not finite): one
+    max-abs reduction per tensor, a single read of the gradients (Adam's step reads them three times)."""
     grads = [q.grad for g in optimizer.param_groups for q in g["params"] if q.grad is not None]
     if not grads:
-        return True
-    return bool(torch.isfinite(torch.stack([torch.linalg.vector_norm(g, ord=math.inf) for g in grads])).all())
+        return torch.zeros((), dtype=torch.float64, device=optimizer.param_groups[0]["params"][0].device)
+    return torch.stack([n.float() for n in torch._foreach_norm(grads, math.inf)]).max().double()
+
+
+def _host_values(hooks: dict) -> dict:
+    """The hooks' tensor values read to the host in one ``tolist`` (one sync for the whole log line)."""
+    names = [k for k, v in hooks.items() if isinstance(v, torch.Tensor)]
+    if not names:
+        return dict(hooks)
+    values = torch.stack([hooks[k].detach().double().reshape(()) for k in names]).tolist()
+    return {**hooks, **dict(zip(names, values))}
 
 
 def _save_or_warn(checkpoint: Callable[[], Path], last_saved: Optional[Path], say: Callable[[str], None],

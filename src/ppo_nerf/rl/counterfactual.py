@@ -23,6 +23,23 @@ from ppo_nerf.rendering import composite_dense, transmittance_dense
 RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (mse, s_ratio) -> reward
 
 
+def composite_from_each(one_minus: torch.Tensor, emitted: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
+    """G_i = emitted_i + one_minus_i * G_{i+1}, G_K = background, for every i at once: the composite
+    of the intervals from i on, (R, K, 3) from one_minus (R, K), emitted (R, K, 3), background (R, 3).
+
+    The recurrence is an affine map per interval, g -> one_minus_i * g + emitted_i, and maps compose
+    associatively, so a scan from the back (Hillis and Steele) takes log2(K) whole-tensor steps
+    instead of K per-interval ones: 8 rounds of kernels for 192 intervals, not 192, and only
+    products of (1 - alpha), no division by a transmittance that can reach zero."""
+    a, b = one_minus, emitted  # after the round of span d, (a_i, b_i) is the map of intervals i..i+2d-1
+    d, k = 1, one_minus.shape[1]
+    while d < k:
+        b = torch.cat([b[:, :-d] + a[:, :-d, None] * b[:, d:], b[:, -d:]], 1)
+        a = torch.cat([a[:, :-d] * a[:, d:], a[:, -d:]], 1)
+        d *= 2
+    return a[..., None] * background[:, None] + b
+
+
 def flip_rewards(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, background: torch.Tensor,
                  target: torch.Tensor, reward_fn: RewardFn, n_bins: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Reward of the mask and of every single-bit flip.
@@ -37,13 +54,9 @@ def flip_rewards(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, b
     one_minus = 1.0 - a
     trans = transmittance_dense(a)  # T_i (R, K)
     front = torch.cumsum(torch.cat([torch.zeros_like(rgbs[:, :1]), (trans * a)[:, :-1, None] * rgbs[:, :-1]], 1), 1)
-    # back[:, i] = G_{i+1}: composite of the intervals after i, normalised by their transmittance.
-    back = torch.empty_like(rgbs)
-    g = background
-    for i in range(k - 1, -1, -1):
-        back[:, i] = g
-        g = a[:, i, None] * rgbs[:, i] + one_minus[:, i, None] * g
-    colour = g  # G_0 = the mask's composite, (R, 3)
+    g = composite_from_each(one_minus, a[..., None] * rgbs, background.expand(r, 3))  # G_i (R, K, 3)
+    back = torch.cat([g[:, 1:], background.expand(r, 3)[:, None]], 1)  # G_{i+1}, G_K = background
+    colour = g[:, 0]  # G_0 = the mask's composite, (R, 3)
     flipped = 1.0 - m  # (R, K) the other value of each bit
     fa = (flipped * alphas)[..., None]
     c_flip = front + trans[..., None] * (fa * rgbs + (1.0 - fa) * back)  # (R, K, 3)

@@ -14,9 +14,10 @@ under a namespaced name. Adapted to this problem:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ppo_nerf.rl.bernoulli import bernoulli_entropy, bernoulli_log_prob
@@ -44,7 +45,8 @@ class PPOConfig:
     """Also subtract their mean (CleanRL does; with per-bit counterfactuals it would shift every
     bit's sign, so it is off by default)."""
     target_kl: float = 0.05
-    """Stop the epochs early once the approximate KL per bit exceeds this (0 disables)."""
+    """Stop the epochs early once an epoch's mean approximate KL per bit exceeds this (checked between
+    epochs: one host sync each; 0 disables)."""
     normalize_returns: bool = False
     """Train the critic on the batch's returns standardised (zero mean, unit deviation), and take the
     ray-level advantage R - V(s) in those units: raw returns of -1000 * MSE are large enough for the
@@ -72,11 +74,110 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
+def normalized_advantages(adv: torch.Tensor, m: torch.Tensor, count: torch.Tensor, center: bool) -> torch.Tensor:
+    """``adv`` over the standard deviation of its valid entries (``m`` (B, K) 1.0 where valid, ``count``
+    their number; and, ``center``, minus their mean); unchanged with fewer than two valid entries.
+    Masked sums of known size: no host sync."""
+    mean = (adv * m).sum() / count.clamp_min(1.0)
+    std = ((adv - mean).square().mul_(m).sum() / (count - 1).clamp_min(1.0)).sqrt()  # unbiased, as Tensor.std
+    out = (adv - mean if center else adv) / (std + 1e-8)
+    return torch.where(count > 1, out, adv)
+
+
+class MinibatchLoss(NamedTuple):
+    """The clipped-surrogate loss of one minibatch and what is logged of it, all () tensors."""
+
+    loss: torch.Tensor
+    policy_loss: torch.Tensor
+    value_loss: torch.Tensor
+    entropy: torch.Tensor
+    approx_kl: torch.Tensor
+    clipfrac: torch.Tensor
+
+
+def ppo_loss(logits: torch.Tensor, values: torch.Tensor, bits: torch.Tensor, old_log_prob: torch.Tensor,
+             adv: torch.Tensor, returns: torch.Tensor, m: torch.Tensor, cfg: PPOConfig) -> MinibatchLoss:
+    """The plain loss, differentiable by autograd: per-bit clipped surrogate and entropy bonus over the
+    valid bits (``m`` (B, K) 1.0 where valid), the critic's squared error; logits, bits, old_log_prob,
+    adv (normalised already) (B, K); values, returns (B,). The reference of ``ppo_loss_grad``."""
+    denom = m.sum().clamp_min(1.0)
+    log_ratio = bernoulli_log_prob(logits, bits) - old_log_prob
+    ratio = log_ratio.exp()
+    pg1 = -adv * ratio
+    pg2 = -adv * ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)
+    policy_loss = (torch.maximum(pg1, pg2) * m).sum() / denom
+    entropy = (bernoulli_entropy(logits) * m).sum() / denom
+    value_loss = 0.5 * torch.mean((values - returns) ** 2)
+    loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_coef * value_loss
+    with torch.no_grad():
+        # k3 estimator of KL(old || new) per bit (Schulman's "approximating KL divergence").
+        approx_kl = (((ratio - 1) - log_ratio) * m).sum() / denom
+        clipfrac = (((ratio - 1.0).abs() > cfg.clip).float() * m).sum() / denom
+    return MinibatchLoss(loss, policy_loss, value_loss, entropy, approx_kl, clipfrac)
+
+
+@torch.no_grad()
+def ppo_loss_grad(logits: torch.Tensor, values: torch.Tensor, bits: torch.Tensor, old_log_prob: torch.Tensor,
+                  adv: torch.Tensor, returns: torch.Tensor, m: torch.Tensor, cfg: PPOConfig
+                  ) -> tuple[MinibatchLoss, torch.Tensor, torch.Tensor]:
+    """``ppo_loss`` (without its graph) and its gradients with respect to the logits (B, K) and the
+    values (B,), in closed form: about a third of the kernels of autograd's walk back through the
+    loss (the backward then runs through the two networks alone; tests hold it equal to autograd).
+
+    With s = sigmoid(l): d log pi(b) / dl = b - s and dH / dl = -l s (1 - s). The surrogate
+    max(-A r, -A clip(r)) has slope -A in r wherever the unclipped branch is the larger or the two
+    are equal (r inside the clip range), and 0 where the clipped branch is the larger."""
+    denom = m.sum().clamp_min(1.0)
+    s = torch.sigmoid(logits)
+    b = bits.to(logits.dtype)
+    log_ratio = -F.binary_cross_entropy_with_logits(logits, b, reduction="none") - old_log_prob
+    ratio = log_ratio.exp()
+    neg_adv = -adv
+    pg1 = neg_adv * ratio
+    pg2 = neg_adv * ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)
+    w = m / denom  # (B, K) each valid bit's share of the masked means
+    policy_loss = (torch.maximum(pg1, pg2) * w).sum()
+    entropy_bits = F.softplus(logits) - logits * s
+    entropy = (entropy_bits * w).sum()
+    err = values - returns
+    value_loss = 0.5 * err.square().mean()
+    loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_coef * value_loss
+    approx_kl = ((ratio - 1 - log_ratio) * w).sum()
+    clipfrac = (((ratio - 1.0).abs() > cfg.clip) * w).sum()
+    slope = torch.where(pg1 >= pg2, neg_adv, torch.zeros_like(adv))  # d surrogate / d r
+    grad_logits = w * (slope * ratio * (b - s) + cfg.entropy_coef * logits * s * (1 - s))
+    grad_values = err * (cfg.value_coef / values.shape[0])
+    return MinibatchLoss(loss, policy_loss, value_loss, entropy, approx_kl, clipfrac), grad_logits, grad_values
+
+
+STATS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac")
+"""What ``ppo_update`` reports per minibatch, as means over the minibatches it applied."""
+
+
+def clip_grad_norms_(groups: list[list[nn.Parameter]], max_norm: float) -> torch.Tensor:
+    """Each group's gradients scaled to a global norm of at most ``max_norm`` (``clip_grad_norm_``
+    in five kernels a group); returns the largest group norm, () (nan or inf where any is not finite)."""
+    norms = []
+    for group in groups:
+        grads = [p.grad for p in group if p.grad is not None]
+        total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+        torch._foreach_mul_(grads, (max_norm / (total + 1e-6)).clamp(max=1.0))
+        norms.append(total)
+    return norms[0] if len(norms) == 1 else torch.stack(norms).max()
+
+
 def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[torch.Tensor], torch.Tensor],
                params: list[nn.Parameter], optimizer: torch.optim.Optimizer, batch: Rollout, cfg: PPOConfig,
                generator: Optional[torch.Generator] = None,
-               critic_params: Optional[list[nn.Parameter]] = None) -> dict[str, float]:
-    """Several epochs of clipped-surrogate updates over minibatches of rays. Returns diagnostics.
+               critic_params: Optional[list[nn.Parameter]] = None) -> dict[str, torch.Tensor]:
+    """Several epochs of clipped-surrogate updates over minibatches of rays. Returns diagnostics as
+    0-dim tensors (the caller reads them when it logs).
+
+    Host syncs: one per epoch after the first, for the KL stop (``cfg.target_kl``), and none per
+    minibatch where the optimiser is a fused Adam: a non-finite minibatch (a NaN reward or state,
+    which would poison Adam's moments) is then skipped on the device (``found_inf``); with another
+    optimiser the skip reads the loss's finiteness. A minibatch without a decidable bit leaves the
+    policy's terms at zero (its masked means are empty) and still trains the critic.
 
     ``params`` are every parameter the optimiser steps; with ``cfg.separate_clip``, ``critic_params``
     (a subset of them) are clipped apart from the rest. ``generator`` draws the minibatches (default:
@@ -89,64 +190,57 @@ def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[
         groups = [[p for p in params if id(p) not in ids], list(critic_params)]
     else:
         groups = [params]
-    n = batch.states.shape[0]
+    n, dev = batch.states.shape[0], batch.states.device
     mb = max(1, n // cfg.minibatches)
-    stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
-    count = 0
-    nonfinite = 0
-    stop = False
-    for _ in range(cfg.epochs):
-        perm = torch.randperm(n, device=batch.states.device, generator=generator)
+    fused = _fused(optimizer)
+    valid = batch.valid.float()  # (R, K), once for every minibatch
+    sums = torch.zeros(len(STATS), device=dev)  # (5,) over the applied minibatches
+    applied = torch.zeros((), device=dev)
+    kl_before, applied_before = sums[3].clone(), applied.clone()
+    tried = 0
+    for epoch in range(cfg.epochs):
+        if epoch > 0 and cfg.target_kl > 0:
+            epoch_kl = (sums[3] - kl_before) / (applied - applied_before).clamp_min(1.0)
+            if float(epoch_kl) > cfg.target_kl:  # the epoch's one host sync
+                break  # the policy moved too far from the one that drew the actions
+            kl_before, applied_before = sums[3].clone(), applied.clone()
+        perm = torch.randperm(n, device=dev, generator=generator)
         for start in range(0, n, mb):
             idx = perm[start:start + mb]
-            valid = batch.valid[idx]
-            if not valid.any():
-                continue
-            logits = actor(batch.states[idx])  # (B, K)
-            log_prob = bernoulli_log_prob(logits, batch.bits[idx])
-            log_ratio = log_prob - batch.old_log_prob[idx]
-            ratio = log_ratio.exp()
+            states, m = batch.states[idx], valid[idx]
             adv = batch.adv[idx]
             if cfg.normalize_advantages:
-                va = adv[valid]
-                if cfg.center_advantages:
-                    adv = adv - va.mean()
-                adv = adv / (va.std() + 1e-8) if va.numel() > 1 else adv
-            pg1 = -adv * ratio
-            pg2 = -adv * ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)
-            policy_loss = masked_mean(torch.maximum(pg1, pg2), valid)
-            entropy = masked_mean(bernoulli_entropy(logits), valid)
-            values = critic(batch.states[idx])
-            value_loss = 0.5 * torch.mean((values - batch.returns[idx]) ** 2)
-            loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_coef * value_loss
+                adv = normalized_advantages(adv, m, m.sum(), cfg.center_advantages)
+            logits, values = actor(states), critic(states)  # (B, K), (B,)
+            terms, grad_logits, grad_values = ppo_loss_grad(logits, values, batch.bits[idx], batch.old_log_prob[idx],
+                                                            adv, batch.returns[idx], m, cfg)
             optimizer.zero_grad(set_to_none=True)
-            if not bool(torch.isfinite(loss)):
-                nonfinite += 1  # a NaN reward or state: this minibatch would poison Adam's moments
+            tried += 1
+            torch.autograd.backward([logits, values], [grad_logits, grad_values])
+            ok = torch.isfinite(terms.loss) & torch.isfinite(clip_grad_norms_(groups, cfg.max_grad_norm))
+            if fused:
+                optimizer.found_inf = (~ok).float()  # the fused step skips itself where this is 1
+            elif not bool(ok):  # another optimiser cannot skip on the device: a sync per minibatch
                 continue
-            loss.backward()
-            for group in groups:
-                nn.utils.clip_grad_norm_(group, cfg.max_grad_norm)
             optimizer.step()
-            with torch.no_grad():
-                # k3 estimator of KL(old || new) per bit (Schulman's "approximating KL divergence").
-                approx_kl = float(masked_mean((ratio - 1) - log_ratio, valid))
-                clipfrac = float(masked_mean(((ratio - 1.0).abs() > cfg.clip).float(), valid))
-            stats["policy_loss"] += float(policy_loss.detach())
-            stats["value_loss"] += float(value_loss.detach())
-            stats["entropy"] += float(entropy.detach())
-            stats["approx_kl"] += approx_kl
-            stats["clipfrac"] += clipfrac
-            count += 1
-            if cfg.target_kl > 0 and approx_kl > cfg.target_kl:
-                stop = True
-                break
-        if stop:
-            break
-    out = {f"ppo/{k}": v / max(count, 1) for k, v in stats.items()}
-    out["ppo/nonfinite_minibatches"] = float(nonfinite)
+            step_stats = torch.stack([terms.policy_loss, terms.value_loss, terms.entropy, terms.approx_kl,
+                                      terms.clipfrac])
+            sums += torch.where(ok, step_stats, torch.zeros_like(step_stats))
+            applied += ok
+    if fused:
+        optimizer.found_inf = None
+    means = sums / applied.clamp_min(1.0)
+    out = {f"ppo/{k}": means[i] for i, k in enumerate(STATS)}
+    out["ppo/nonfinite_minibatches"] = tried - applied
     with torch.no_grad():
         y, v = batch.returns, batch.old_values
         var_y = torch.var(y)
-        out["ppo/explained_variance"] = float(1 - torch.var(y - v) / var_y) if var_y > 0 else float("nan")
-    out["ppo/updates"] = count
+        out["ppo/explained_variance"] = torch.where(var_y > 0, 1 - torch.var(y - v) / var_y,
+                                                    torch.full_like(var_y, float("nan")))
+    out["ppo/updates"] = applied
     return out
+
+
+def _fused(optimizer: torch.optim.Optimizer) -> bool:
+    """Whether the optimiser's step can skip itself on the device (a fused Adam reads ``found_inf``)."""
+    return isinstance(optimizer, torch.optim.Adam) and bool(optimizer.defaults.get("fused"))

@@ -116,16 +116,16 @@ class OccupancyGrid(nn.Module):
         self.occs.mul_(self.cfg.ema_decay)
         self.occs.scatter_reduce_(0, idx, new, reduce="amax")
         collectives.all_reduce_(self.occs, "max")
-        thre = min(self.cfg.threshold, float(self.occs.mean()))
-        self.binary.copy_(self.occs > thre)
+        self.binary.copy_(self.occs > self.occs.mean().clamp(max=self.cfg.threshold))  # a tensor: no host sync
 
-    def update(self, step: int, density_fn: DensityFn) -> dict[str, float]:
+    def update(self, step: int, density_fn: DensityFn) -> dict[str, torch.Tensor]:
         """The training loop's call after each optimiser step: a refresh every ``update_every`` steps
-        (every cell during the warm-up); returns what to log."""
+        (every cell during the warm-up); returns what to log, as tensors (the loop reads them once
+        per log line)."""
         if step % self.cfg.update_every != 0:
             return {}
         self.refresh(density_fn, all_cells=step < self.cfg.warmup_steps)
-        return {"sampler/occupied_fraction": float(self.binary.float().mean())}
+        return {"sampler/occupied_fraction": self.binary.float().mean()}
 
 
 class OccupancyGridSampler(Sampler):
@@ -142,4 +142,4 @@ class OccupancyGridSampler(Sampler):
     def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
         starts, ends = uniform_bins(rays, self.cfg.n_bins, self.training)
         keep, _ = self.grid.along(rays, starts, ends)
-        return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.cfg.early_termination)
+        return pack_dense(starts, ends, terminate_early(rays, starts, ends, keep, density_fn, self.cfg.early_termination))

@@ -85,7 +85,7 @@ class PPOSampler(Sampler):
         starts, ends, valid, occupied, grid_alpha = self.bins(rays, self.training)
         logits = self.agent.logits(self.agent.states(rays, occupied, grid_alpha))
         keep = (torch.sigmoid(logits) > self.cfg.threshold) & self.decidable(valid, occupied)
-        return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.cfg.early_termination)
+        return pack_dense(starts, ends, terminate_early(rays, starts, ends, keep, density_fn, self.cfg.early_termination))
 
     @torch.no_grad()
     def sample_train(self, rays: RayBundle, density_fn: Optional[DensityFn], progress: float
@@ -102,10 +102,11 @@ class PPOSampler(Sampler):
         explore = torch.rand(n, device=logits.device) < fraction  # (R,)
         explore_keep = occupied if c.explore_sampler == "occupancy" else valid
         policy_keep = (greedy if c.field_mask == "greedy" else bits) & allowed
-        samples = pack_dense(starts, ends, torch.where(explore[:, None], explore_keep, policy_keep))
+        keep = torch.where(explore[:, None], explore_keep, policy_keep)
         if c.explore_sampler == "occupancy":
             # Early termination on the exploration rays, exactly as the occupancy-grid sampler does.
-            samples = terminate_early(samples, rays, density_fn, c.occupancy.early_termination, among=explore)
+            keep = terminate_early(rays, starts, ends, keep, density_fn, c.occupancy.early_termination, among=explore)
+        samples = pack_dense(starts, ends, keep)
         m = min(n, c.rollout_rays)
         rollout = PPORollout(rays=rays[:m], states=states[:m], bits=bits[:m], starts=starts[:m], ends=ends[:m],
                              allowed=allowed[:m], log_prob=bernoulli_log_prob(logits[:m], bits[:m]),

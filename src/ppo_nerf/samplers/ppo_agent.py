@@ -60,6 +60,15 @@ class PPORollout:
     """The share of the batch's rays that were exploration rays (logged)."""
 
 
+def fused_if_available() -> dict:
+    """``{"fused": True}`` where this torch has a fused Adam for CPU tensors (2.4 and later), else nothing."""
+    try:
+        torch.optim.Adam([nn.Parameter(torch.zeros(1))], fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return {}
+    return {"fused": True}
+
+
 class PPOAgent(nn.Module):
     """A policy (actor) that reads a ray's state and outputs one Bernoulli logit per interval, a critic
     for its value, and their own Adam (the field's optimiser never sees them)."""
@@ -75,8 +84,9 @@ class PPOAgent(nn.Module):
         with torch.no_grad():
             self.actor[-1].bias.fill_(math.log(cfg.init_rate / (1 - cfg.init_rate)))
         self.critic = mlp(self.state_dim, 64, 2, 1, out_gain=1.0)
+        # fused where torch has it: its step skips a non-finite minibatch without a host sync (rl/ppo.py)
         self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
-                                          lr=cfg.lr, eps=1e-5)
+                                          lr=cfg.lr, eps=1e-5, **fused_if_available())
 
     def states(self, rays: RayBundle, occupied: torch.Tensor, grid_alpha: torch.Tensor) -> torch.Tensor:
         """Policy input (R, D): Fourier(origin, L=10), Fourier(direction, L=4)[, grid bits or alphas]."""
@@ -121,7 +131,7 @@ class PPOAgent(nn.Module):
         return alphas, rgbs
 
     def update(self, rollout: PPORollout, field: nn.Module, target: torch.Tensor, background: torch.Tensor,
-               step: int) -> dict[str, float]:
+               step: int) -> dict[str, torch.Tensor | float]:
         """One PPO update on ``rollout`` every ``update_every`` steps (else nothing).
 
         target, background: (R, 3) of the whole training batch; the rollout's rays are its first M.
@@ -159,9 +169,10 @@ class PPOAgent(nn.Module):
         # The same update on the same data gives the same weights; the broadcast keeps it so even where
         # a reduction's order differs between ranks.
         collectives.broadcast_(params)
-        stats["ppo/mean_reward"] = float(reward.mean())
-        stats["ppo/samples_per_ray"] = float(ro.policy_spr)
-        stats["ppo/greedy_samples_per_ray"] = float(ro.greedy_spr)
+        # tensors: the training loop reads them with its log line, not here
+        stats["ppo/mean_reward"] = reward.mean()
+        stats["ppo/samples_per_ray"] = ro.policy_spr
+        stats["ppo/greedy_samples_per_ray"] = ro.greedy_spr
         stats["ppo/explore_fraction"] = ro.explore_fraction
-        stats["ppo/decidable_per_ray"] = float(ro.allowed.float().sum(1).mean())
+        stats["ppo/decidable_per_ray"] = ro.allowed.float().sum(1).mean()
         return stats

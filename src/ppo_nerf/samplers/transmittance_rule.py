@@ -43,4 +43,4 @@ class TransmittanceRuleSampler(Sampler):
         starts, ends = uniform_bins(rays, self.n_bins, jitter=False)
         occupied, alpha = self.grid.along(rays, starts, ends)
         keep = rule_mask(alpha, occupied, self.tau, self.epsilon)
-        return terminate_early(pack_dense(starts, ends, keep), rays, density_fn, self.early_termination)
+        return pack_dense(starts, ends, terminate_early(rays, starts, ends, keep, density_fn, self.early_termination))
