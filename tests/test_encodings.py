@@ -146,11 +146,26 @@ def test_extension_failure_falls_back(monkeypatch, caplog):
     monkeypatch.setenv("CXX", "definitely-not-a-compiler-xyz")
     with caplog.at_level(logging.WARNING):
         enc = HashGridEncoding(HashGridConfig(**{**MIXED.__dict__, "backend": "cpp"}))
+        assert not hash_grid_fast._EXT_TRIED  # nothing is built before a CPU forward wants it
+        assert enc(torch.rand(10, 3)).shape == (10, 8)
     assert hash_grid_fast.load_extension() is None
     assert "compiler" in (hash_grid_fast.extension_error() or "")
     assert any("torch" in r.getMessage() for r in caplog.records)
     assert enc.backend_for(torch.device("cpu")) == "torch"
-    assert enc(torch.rand(10, 3)).shape == (10, 8)
+
+
+def test_extension_is_built_by_the_first_cpu_forward_only(monkeypatch):
+    """A CUDA run never waits for the C++ build: building the encoding builds nothing, another
+    device never asks for it, and the first CPU forward of a backend that can use it does."""
+    calls = []
+    monkeypatch.setattr(hash_grid_fast, "load_extension", lambda verbose=False: calls.append(1))  # returns None
+    enc = HashGridEncoding(HashGridConfig(**MIXED.__dict__))
+    assert calls == []
+    assert enc.backend_for(torch.device("cuda")) == "torch" and calls == []
+    assert HashGridEncoding(HashGridConfig(**{**MIXED.__dict__, "backend": "torch"}))(torch.rand(4, 3)).shape == (4, 8)
+    assert calls == []
+    assert enc(torch.rand(4, 3)).shape == (4, 8)
+    assert calls == [1]
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -30,6 +30,37 @@ def test_adam_falls_back_where_fused_is_unsupported():
     assert adam([p], foreach=True).defaults.get("fused") in (None, False)
 
 
+def test_adam_falls_back_where_this_torch_has_no_fused_step(monkeypatch):
+    """torch 2.3 has no fused Adam on the CPU (README: any torch >= 2.3): simulated by an Adam that
+    refuses ``fused=True`` as 2.3's does, the optimiser is the default one and still steps."""
+    from ppo_nerf.engine import optim
+
+    real = torch.optim.Adam
+
+    class NoFusedAdam(real):
+        def __init__(self, params, *args, fused=None, **kwargs):
+            if fused:
+                raise RuntimeError("`fused=True` requires all the params to be floating point Tensors of "
+                                   "supported devices: ['cuda', 'xpu', 'privateuseone']")
+            super().__init__(params, *args, fused=fused, **kwargs)
+
+    monkeypatch.setattr(torch.optim, "Adam", NoFusedAdam)
+    optim.fused_adam_works.cache_clear()
+    try:
+        p = torch.nn.Parameter(torch.ones(4))
+        opt = adam([p], lr=0.1)
+        assert not opt.defaults.get("fused")
+        p.grad = torch.ones(4)
+        opt.step()
+        assert (p < 1).all()
+        model = build_model(preset("ngp-uniform"), AABB)
+        assert not make_optimizer(model, preset("ngp-uniform").train).defaults.get("fused")
+    finally:
+        optim.fused_adam_works.cache_clear()  # the real torch's answer for the tests after this one
+    monkeypatch.undo()
+    assert adam([torch.nn.Parameter(torch.ones(4))]).defaults["fused"] is True
+
+
 def test_schedule_warms_up_then_decays_to_the_final_factor():
     tc = preset("ngp-occ").train
     tc.max_steps = 1000

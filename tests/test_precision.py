@@ -30,10 +30,35 @@ def test_cpuinfo_flags_are_read(tmp_path):
 def test_auto_resolves_from_the_detector(monkeypatch):
     monkeypatch.setattr(precision, "cpu_has_bf16_units", lambda: True)
     assert precision.resolve_precision("auto", CPU) == "bf16"
-    assert precision.resolve_precision("auto", torch.device("cuda")) == "fp32"  # CUDA keeps fp32 unless asked
     monkeypatch.setattr(precision, "cpu_has_bf16_units", lambda: False)
     assert precision.resolve_precision("auto", CPU) == "fp32"  # the fallback: never emulated bf16
     assert precision.resolve_precision("fp32", CPU) == "fp32"
+
+
+def test_auto_on_cuda_is_bf16_where_the_gpu_has_bf16_units(monkeypatch):
+    cuda = torch.device("cuda")
+    monkeypatch.setattr(precision, "cpu_has_bf16_units", lambda: False)  # the CPU's units do not matter on CUDA
+    monkeypatch.setattr(precision, "cuda_has_bf16_units", lambda device: True)  # Ampere, Hopper
+    assert precision.resolve_precision("auto", cuda) == "bf16"
+    monkeypatch.setattr(precision, "cuda_has_bf16_units", lambda device: False)  # Volta, Turing
+    assert precision.resolve_precision("auto", cuda) == "fp32"
+    assert precision.resolve_precision("fp32", cuda) == "fp32"
+    if not torch.cuda.is_available():
+        monkeypatch.undo()
+        assert precision.cuda_has_bf16_units(cuda) is False  # no CUDA: no units, no error
+
+
+def test_tf32_is_allowed_on_cuda_only(monkeypatch):
+    matmul = torch.backends.cuda.matmul
+    name = "fp32_precision" if hasattr(matmul, "fp32_precision") else "allow_tf32"
+    before = getattr(matmul, name)
+    try:
+        precision.allow_tf32(CPU)
+        assert getattr(matmul, name) == before  # a CPU run changes no matmul setting
+        precision.allow_tf32(torch.device("cuda"))
+        assert getattr(matmul, name) in ("tf32", True)
+    finally:
+        setattr(matmul, name, before)
 
 
 def test_bf16_without_units_is_kept_with_a_warning(monkeypatch, caplog):

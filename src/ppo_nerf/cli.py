@@ -49,6 +49,15 @@ def _add_server_args(s: argparse.ArgumentParser) -> None:
 
 
 DEVICE_HELP = "auto (CUDA where available), cpu or cuda"
+CHUNK_HELP = ("rays per render chunk: auto (default: 4096 on a CPU, 2^18 on CUDA, 2^14 for nerf there) or N "
+              "(speed and memory only, never the image)")
+
+
+def _add_render_chunk(s: argparse.ArgumentParser, saved: bool = False) -> None:
+    from ppo_nerf.sizes import parse_size
+
+    s.add_argument("--render-chunk", type=parse_size, default=None, metavar="auto|N",
+                   help=CHUNK_HELP + ("; saved in config.json" if saved else "; default: the run's own"))
 
 
 def _add_make_scene(sub) -> None:
@@ -94,6 +103,7 @@ def _add_process_data(sub) -> None:
 
 def _add_train(sub) -> None:
     from ppo_nerf.configs import PRESETS
+    from ppo_nerf.sizes import parse_size
 
     s = sub.add_parser("train", help="train a preset on a dataset, or continue a run (--resume)")
     s.add_argument("--data", default=None, help="dataset folder (Blender or instant-ngp transforms)")
@@ -109,6 +119,10 @@ def _add_train(sub) -> None:
     s.add_argument("--checkpoint-seconds", type=_nonnegative_float, default=None, metavar="S",
                    help="a checkpoint every S seconds of training besides every 2000 steps (default 60; 0: off)")
     s.add_argument("--device", default="auto", help=DEVICE_HELP)
+    s.add_argument("--samples-per-step", type=parse_size, default=None, metavar="auto|N",
+                   help="samples the field sees per step: auto (default: 2^16 on a CPU, 2^15 for nerf; 2^18 on "
+                        "CUDA), saved in config.json as the number; a resumed run keeps its own")
+    _add_render_chunk(s, saved=True)
     s.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     s.add_argument("--log2-hashmap-size", type=int, choices=range(12, 25), default=None, metavar="12..24",
                    help="log2 of the hash table size T per level (default 19; smaller = smaller web bundle)")
@@ -132,6 +146,7 @@ def _add_eval(sub) -> None:
     s.add_argument("--lpips-net", default="alex", choices=["alex", "vgg", "squeeze"])
     s.add_argument("--no-images", action="store_true", help="do not save renders and error maps")
     s.add_argument("--device", default="auto", help=DEVICE_HELP)
+    _add_render_chunk(s)
     s.add_argument("--output", required=True, help="metrics JSON to write")
     s.set_defaults(func=cmd_eval)
 
@@ -144,6 +159,7 @@ def _add_samplers(sub) -> None:
     s.add_argument("--split", default="test")
     s.add_argument("--max-views", type=_positive_int, default=None, help="render only the first K views")
     s.add_argument("--device", default="auto", help=DEVICE_HELP)
+    _add_render_chunk(s)
     s.add_argument("--output", required=True, help="folder for samplers.json and pareto.png")
     s.set_defaults(func=cmd_samplers)
 
@@ -159,6 +175,7 @@ def _add_render(sub) -> None:
     s.add_argument("--frames", type=_positive_int, default=60, help="frames of the orbit video")
     s.add_argument("--fps", type=_positive_int, default=24)
     s.add_argument("--device", default="auto", help=DEVICE_HELP)
+    _add_render_chunk(s)
     s.set_defaults(func=cmd_render)
 
 
@@ -177,6 +194,8 @@ def _add_export(sub) -> None:
                    help="neural (default): the hash-grid field and the PPO policy in the shader; baked: the field "
                         "sampled once into a voxel grid, one texel fetch per sample (docs/web.md)")
     s.add_argument("--bake-resolution", type=_positive_int, default=128, help="voxels per side of a baked bundle")
+    s.add_argument("--device", default="auto", help=DEVICE_HELP + ": where the field runs to bake it (--format "
+                   "baked); the neural format only reads and quantizes the weights, on the CPU")
     s.set_defaults(func=cmd_export)
 
 

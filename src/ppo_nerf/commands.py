@@ -45,6 +45,8 @@ def _set_budget(cfg, args) -> None:
         cfg.train.keep_every = args.keep_every
     if args.checkpoint_seconds is not None:
         cfg.train.checkpoint_seconds = args.checkpoint_seconds
+    if getattr(args, "render_chunk", None) is not None:  # speed and memory only: a resumed run may change it
+        cfg.train.render_chunk = args.render_chunk
 
 
 def build_train_config(args):
@@ -61,7 +63,15 @@ def build_train_config(args):
     if args.log2_hashmap_size is not None:
         cfg.model.ngp.grid.log2_hashmap_size = args.log2_hashmap_size
     cfg.model.ngp.precision = getattr(args, "precision", None) or "auto"
+    if getattr(args, "samples_per_step", None) is not None:
+        cfg.train.target_samples_per_step = args.samples_per_step
     return cfg
+
+
+def _explicit(args, name: str):
+    """A size flag's number (None where it is not given or is "auto": a resumed run keeps its own)."""
+    value = getattr(args, name, None)
+    return None if value in (None, "auto") else value
 
 
 def resume_config(args):
@@ -77,7 +87,9 @@ def resume_config(args):
     if args.data is not None and Path(args.data).resolve() != Path(cfg.data).resolve():
         raise PPONeRFError(f"--resume {run}: the run trains on {cfg.data}, not --data {args.data}")
     for flag, given, have in (("--downscale", args.downscale, cfg.downscale), ("--seed", args.seed, cfg.seed),
-                              ("--log2-hashmap-size", args.log2_hashmap_size, cfg.model.ngp.grid.log2_hashmap_size)):
+                              ("--log2-hashmap-size", args.log2_hashmap_size, cfg.model.ngp.grid.log2_hashmap_size),
+                              ("--samples-per-step", _explicit(args, "samples_per_step"),
+                               cfg.train.target_samples_per_step)):
         if given is not None and given != have:
             raise PPONeRFError(f"--resume {run}: the run has {flag} {have}; it cannot change on resume")
     if args.overwrite:
@@ -123,14 +135,17 @@ def cmd_train(args) -> int:
 
 
 def cmd_export(args) -> int:
+    from ppo_nerf.pipeline import resolve_device
     from ppo_nerf.web.export import export_run, format_summary
 
+    device = resolve_device(getattr(args, "device", "auto"))
     if args.format == "baked":
         from ppo_nerf.web.bake import BakeConfig
         from ppo_nerf.web.baked_bundle import export_baked_run
 
         cfg = BakeConfig(resolution=args.bake_resolution, early_termination=args.early_termination)
-        print(format_summary(export_baked_run(Path(args.run), Path(args.output), cfg, args.include_source)))
+        print(format_summary(export_baked_run(Path(args.run), Path(args.output), cfg, args.include_source,
+                                              device=device)))
         return 0
     print(format_summary(export_run(Path(args.run), Path(args.output), early_termination=args.early_termination,
                                     precision=args.precision, include_source=args.include_source)))
@@ -151,7 +166,8 @@ def cmd_eval(args) -> int:
     from ppo_nerf.eval.evaluate import evaluate
 
     evaluate(Path(args.run), Path(args.output), data=args.data, split=args.split, device=args.device,
-             max_views=args.max_views, save_images=not args.no_images, lpips_net=args.lpips_net)
+             max_views=args.max_views, save_images=not args.no_images, lpips_net=args.lpips_net,
+             render_chunk=args.render_chunk or "auto")
     return 0
 
 
@@ -161,7 +177,7 @@ def cmd_samplers(args) -> int:
     if not (Path(args.run) / "config.json").is_file():
         raise PPONeRFError(f"{args.run}: not a run folder (no config.json)")
     compare_samplers(Path(args.run), Path(args.output), data=args.data, split=args.split, max_views=args.max_views,
-                     device=args.device, command=" ".join(["ppo-nerf"] + list(sys.argv[1:] if args.argv is None
+                     device=args.device, render_chunk=args.render_chunk or "auto", command=" ".join(["ppo-nerf"] + list(sys.argv[1:] if args.argv is None
                                                                              else args.argv)))
     print(f"wrote {Path(args.output) / 'samplers.json'} and {Path(args.output) / 'pareto.png'}")
     return 0
@@ -171,7 +187,8 @@ def cmd_render(args) -> int:
     from ppo_nerf.eval.render import render
 
     render(Path(args.run), Path(args.output), device=args.device, c2w=args.c2w, width=args.width,
-           height=args.height, fov_x=args.fovx, n_frames=args.frames, fps=args.fps)
+           height=args.height, fov_x=args.fovx, n_frames=args.frames, fps=args.fps,
+           render_chunk=args.render_chunk or "auto")
     return 0
 
 

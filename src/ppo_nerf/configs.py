@@ -19,6 +19,7 @@ from ppo_nerf.samplers.hierarchical import HierarchicalSamplerConfig
 from ppo_nerf.samplers.occupancy import OccupancyGridConfig
 from ppo_nerf.samplers.ppo import PPOSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSamplerConfig
+from ppo_nerf.sizes import AUTO, Size
 
 
 @dataclass
@@ -75,14 +76,17 @@ class TrainConfig:
     """Adam betas."""
     weight_decay_mlp: float = 1e-6
     """L2 weight decay on the MLPs only (never on the hash tables)."""
-    target_samples_per_step: int = 1 << 16
-    """The ray batch is resized every step so that the field sees about this many samples."""
+    target_samples_per_step: Size = AUTO
+    """The ray batch is resized every step so that the field sees about this many samples; "auto"
+    (resolved when training starts and saved): 2^16 on a CPU (2^15 for the nerf field), 2^18 on
+    CUDA (sizes.py)."""
     initial_rays: int = 1024
     """Rays in the first batch."""
     min_rays: int = 256
     """Smallest ray batch."""
-    max_rays: int = 1 << 14
-    """Largest ray batch."""
+    max_rays: Size = AUTO
+    """Largest ray batch; "auto" (resolved when training starts and saved): 2^14 on a CPU (4096 for
+    the nerf field), 2^18 on CUDA (4096 for the nerf field, the paper's batch)."""
     random_background: bool = True
     """Composite training images on a random colour per ray, so the field must learn empty space
     as transparent (evaluation always uses the dataset's background, white for synthetic scenes)."""
@@ -100,8 +104,10 @@ class TrainConfig:
     """Checkpoints at multiples of this step are kept beyond ``keep_checkpoints`` (0: none pinned)."""
     max_nonfinite_steps: int = 20
     """A non-finite loss or gradient skips that step's update; this many in a row stop the run."""
-    render_chunk: int = 4096
-    """Rays per chunk when rendering whole images."""
+    render_chunk: Size = AUTO
+    """Rays per chunk when rendering whole images (speed and memory only, never the image);
+    "auto" stays "auto" in config.json and means the rendering process's device: 4096 on a CPU,
+    2^18 on CUDA (2^14 for the nerf field; sizes.py)."""
 
 
 @dataclass
@@ -139,13 +145,12 @@ def _ngp_uniform() -> RunConfig:
 
 def _nerf() -> RunConfig:
     # Mildenhall et al.: Adam 5e-4 decaying to 5e-5, 4096 rays of 64 + 128 samples (fewer on a CPU:
-    # the batch follows the samples-per-step target like every preset).
+    # the batch follows the samples-per-step target like every preset; sizes.py has its "auto"s).
     return RunConfig(
         method="nerf",
         model=ModelConfig(field_type="nerf", sampler=SamplerConfig(kind="hierarchical")),
         train=TrainConfig(lr=5e-4, lr_final_factor=0.1, adam_eps=1e-7, adam_betas=(0.9, 0.999),
-                          weight_decay_mlp=0.0, target_samples_per_step=1 << 15, initial_rays=128,
-                          min_rays=64, max_rays=4096, checkpoint_every=5000),
+                          weight_decay_mlp=0.0, initial_rays=128, min_rays=64, checkpoint_every=5000),
     )
 
 

@@ -9,12 +9,14 @@ from typing import Optional
 
 import torch
 
+from ppo_nerf import sizes
 from ppo_nerf.checkpoints import list_checkpoints, read_checkpoint
 from ppo_nerf.configs import RunConfig, config_from_dict, config_to_dict
 from ppo_nerf.data.dataset import SceneDataset
 from ppo_nerf.errors import CheckpointError, PPONeRFError, TrainingError
 from ppo_nerf.fields.nerf import NeRFField
 from ppo_nerf.fields.ngp import NGPField, max_resolution_from_scene
+from ppo_nerf.fields.precision import allow_tf32
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model, NGPModel, VanillaNeRFModel
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
@@ -22,17 +24,23 @@ from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
 from ppo_nerf.samplers.ppo_agent import PPOAgent
 from ppo_nerf.samplers.uniform import UniformSampler
+from ppo_nerf.sizes import AUTO, Size
 from ppo_nerf.space import SceneSpace
 
 
 def resolve_device(name: str) -> torch.device:
+    """``--device`` as a torch device (auto: CUDA where available). Every command that computes
+    comes through here, so this is where a CUDA device gets its process-wide settings (TF32
+    matmuls, fields/precision.py); a CPU device changes nothing."""
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise PPONeRFError(f"--device {name}: CUDA is not available on this machine (try --device cpu)")
     if name not in ("cpu",) and not name.startswith("cuda"):
         raise PPONeRFError(f"--device {name!r}: expected auto, cpu or cuda")
-    return torch.device(name)
+    device = torch.device(name)
+    allow_tf32(device)
+    return device
 
 
 def fit_to_scene(cfg: RunConfig, data: SceneDataset) -> tuple[RunConfig, torch.Tensor]:
@@ -110,12 +118,16 @@ def load_config(run_dir: Path) -> RunConfig:
         raise CheckpointError(f"{path}: not a valid run config: {e}") from None
 
 
-def load_run(run_dir: Path, device: torch.device, checkpoint: Optional[Path] = None) -> tuple[RunConfig, Model, int, Path]:
+def load_run(run_dir: Path, device: torch.device, checkpoint: Optional[Path] = None,
+             render_chunk: Size = AUTO) -> tuple[RunConfig, Model, int, Path]:
     """Config, model with its weights on `device` (eval mode), step, checkpoint path.
 
     The latest checkpoint unless one is named; it is verified (checkpoints.read_checkpoint), and a
-    corrupt one is an error, not silently replaced by an older one (`train --resume` falls back)."""
-    cfg = load_config(run_dir)
+    corrupt one is an error, not silently replaced by an older one (`train --resume` falls back).
+    The config's sizes are numbers for ``device`` (sizes.for_device): the render chunk is
+    ``render_chunk`` where that is a number (a command's ``--render-chunk``), else the run's own,
+    "auto" being the device's."""
+    cfg = sizes.for_device(load_config(run_dir), device, render_chunk)
     ckpts = list_checkpoints(run_dir)
     path = Path(checkpoint) if checkpoint else (ckpts[-1] if ckpts else None)
     if path is None:

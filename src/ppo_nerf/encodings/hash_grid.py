@@ -55,20 +55,23 @@ class HashGridEncoding(torch.nn.Module):
         table.uniform_(-cfg.init_scale, cfg.init_scale)
         self.params = torch.nn.Parameter(table)
         self._layout_tensors: dict[torch.device, hash_grid_fast.LayoutTensors] = {}
-        if cfg.backend in ("auto", "cpp"):
-            ext = hash_grid_fast.load_extension()
-            if ext is None and cfg.backend == "cpp":
-                logger.warning(
-                    "hash grid: backend 'cpp' requested but unavailable (%s); using 'torch'",
-                    hash_grid_fast.extension_error(),
-                )
+        self._warned = False
+        # The C++ extension is built by the first CPU forward that wants it (backend_for), never
+        # here: a CUDA run, on every rank, would otherwise wait 30-90 s for a build it never uses.
 
     def backend_for(self, device: torch.device) -> str:
-        """The backend forward() uses for inputs on ``device``."""
+        """The backend forward() uses for inputs on ``device`` (on the CPU, the first call builds
+        the C++ extension; on any other device nothing is built)."""
         if self.cfg.backend == "reference":
             return "reference"
-        if self.cfg.backend in ("auto", "cpp") and device.type == "cpu" and hash_grid_fast.load_extension() is not None:
+        if self.cfg.backend not in ("auto", "cpp") or device.type != "cpu":
+            return "torch"
+        if hash_grid_fast.load_extension() is not None:
             return "cpp"
+        if self.cfg.backend == "cpp" and not self._warned:
+            self._warned = True
+            logger.warning("hash grid: backend 'cpp' requested but unavailable (%s); using 'torch'",
+                           hash_grid_fast.extension_error())
         return "torch"
 
     def _lt(self, device: torch.device) -> hash_grid_fast.LayoutTensors:

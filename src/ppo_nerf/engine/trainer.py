@@ -49,6 +49,7 @@ from ppo_nerf.fields.precision import describe, resolve_precision
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import build_model, fit_to_scene, model_state, restore_model, save_config
+from ppo_nerf.sizes import render_chunk, training_sizes
 
 EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}
 """How `ppo-nerf train` exits after a signal (128 + the signal's number, as shells report it)."""
@@ -95,6 +96,7 @@ class Trainer:
         train_data = load_dataset(cfg.data, "train", cfg.downscale)
         val_data = load_dataset(cfg.data, "val", cfg.downscale)
         cfg, self.box = fit_to_scene(cfg, train_data)
+        cfg = training_sizes(cfg, device)  # "auto" batch sizes saved as this device's numbers
         if cfg.model.field_type == "ngp":  # "auto" saved resolved, so eval and --resume run what training ran
             cfg.model.ngp.precision = resolve_precision(cfg.model.ngp.precision, device)
         self.model = model = build_model(cfg, self.box).to(device).train()
@@ -128,11 +130,13 @@ class Trainer:
         self.pixels = PixelSampler(train_data, device)
         self.eval_bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
         self.validator = Validator(val_data, model.space, device, self.eval_bg.cpu(),
-                                   chunk=cfg.train.render_chunk) if world.is_main else None
+                                   chunk=render_chunk(cfg, device)) if world.is_main else None
         self.log = RunLog(run_dir) if world.is_main else NullLog()
         self.saver = Checkpointer(cfg.train, self.progress, self.log)
         if cfg.model.field_type == "ngp":  # in the log, not on stderr: a user's error stays one line there
             self.log.line({"step": self.progress.step, "precision": describe(cfg.model.ngp.precision, device)})
+        self.log.line({"step": self.progress.step, "sizes": {"target_samples_per_step": cfg.train.target_samples_per_step,
+                       "max_rays": cfg.train.max_rays, "render_chunk": render_chunk(cfg, device)}})
 
     def train_step(self) -> StepStats:
         """One optimisation step: learning rate, rays, render, loss, backward, Adam, then the grid's

@@ -21,6 +21,7 @@ from ppo_nerf.eval.metrics import LPIPS, psnr, ssim
 from ppo_nerf.eval.render import render_view, timed_render_view
 from ppo_nerf.files import write_json
 from ppo_nerf.pipeline import load_run, resolve_device
+from ppo_nerf.sizes import AUTO, Size
 
 
 def _std(values: list) -> Optional[float]:
@@ -35,10 +36,11 @@ def _mean(values: list) -> Optional[float]:
 
 def evaluate(run_dir: Path, output: Path, data: Optional[str] = None, split: str = "test", device: str = "auto",
              max_views: Optional[int] = None, save_images: bool = True, lpips_net: str = "alex",
-             quiet: bool = False) -> dict:
-    """Evaluates the run's latest checkpoint on ``split`` and writes the eval JSON to ``output``; returns it."""
+             quiet: bool = False, render_chunk: Size = AUTO) -> dict:
+    """Evaluates the run's latest checkpoint on ``split`` and writes the eval JSON to ``output``; returns it.
+    ``render_chunk``: rays per chunk (a number), else the run's own, "auto" being the device's."""
     dev = resolve_device(device)
-    cfg, model, step, ckpt = load_run(Path(run_dir), dev)
+    cfg, model, step, ckpt = load_run(Path(run_dir), dev, render_chunk=render_chunk)
     data_dir = data or cfg.data
     dataset = load_dataset(data_dir, split, cfg.downscale)
     n_views = len(dataset) if max_views is None else min(max_views, len(dataset))

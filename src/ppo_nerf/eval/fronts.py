@@ -32,6 +32,7 @@ from ppo_nerf.eval.render import render_view, timed_render_view
 from ppo_nerf.files import write_json
 from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run, resolve_device
+from ppo_nerf.sizes import AUTO, Size
 from ppo_nerf.samplers.base import Sampler
 from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
@@ -114,12 +115,13 @@ def variants(model: NGPModel, sweep: SweepConfig) -> Iterator[tuple[str, dict, S
 
 def compare_samplers(run_dir: Path, output: Path, data: Optional[str] = None, split: str = "test",
                      max_views: Optional[int] = None, device: str = "auto", sweep: Optional[SweepConfig] = None,
-                     command: Optional[str] = None, plot: bool = True, print_fn=print) -> dict:
+                     command: Optional[str] = None, plot: bool = True, print_fn=print,
+                     render_chunk: Size = AUTO) -> dict:
     """Renders the run's field with every sampler variant; writes OUTPUT/samplers.json and
-    OUTPUT/pareto.png; returns the JSON's dict."""
+    OUTPUT/pareto.png; returns the JSON's dict (``render_chunk`` as in ``pipeline.load_run``)."""
     sweep = sweep or SweepConfig()
     dev = resolve_device(device)
-    cfg, model, step, ckpt = load_run(Path(run_dir), dev)
+    cfg, model, step, ckpt = load_run(Path(run_dir), dev, render_chunk=render_chunk)
     if cfg.model.field_type != "ngp":
         raise PPONeRFError(f"{run_dir}: samplers compares samplers on a hash-grid field, not {cfg.model.field_type!r}")
     dataset = load_dataset(data or cfg.data, split, cfg.downscale)

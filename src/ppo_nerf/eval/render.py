@@ -19,6 +19,7 @@ from ppo_nerf.eval.memory import synchronize
 from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import load_run, resolve_device
+from ppo_nerf.sizes import AUTO, Size
 from ppo_nerf.space import SceneSpace
 
 VIDEO_SUFFIXES = {".mp4", ".mov", ".mkv", ".webm", ".gif"}
@@ -79,14 +80,15 @@ def single_camera(c2w: torch.Tensor, width: int, height: int, fov_x: float) -> C
 
 def render(run_dir: Path, output: Path, device: str = "auto", c2w: Optional[str] = None,
            width: Optional[int] = None, height: Optional[int] = None, fov_x: Optional[float] = None,
-           n_frames: int = 60, fps: int = 24, quiet: bool = False) -> Path:
-    """`ppo-nerf render`: an image (.png/.jpg, the first training camera or ``c2w``) or an orbit video."""
+           n_frames: int = 60, fps: int = 24, quiet: bool = False, render_chunk: Size = AUTO) -> Path:
+    """`ppo-nerf render`: an image (.png/.jpg, the first training camera or ``c2w``) or an orbit video
+    (``render_chunk``: rays per chunk, a number, else the run's own, "auto" being the device's)."""
     output = Path(output)
     suffix = output.suffix.lower()
     if suffix not in VIDEO_SUFFIXES | IMAGE_SUFFIXES:
         raise PPONeRFError(f"{output}: unknown output type {suffix!r}; use .mp4 for a video or .png for an image")
     dev = resolve_device(device)
-    cfg, model, step, _ = load_run(Path(run_dir), dev)
+    cfg, model, step, _ = load_run(Path(run_dir), dev, render_chunk=render_chunk)
     info = read_scene_info(Path(run_dir))
     w = width or info["width"]
     h = height or info["height"]

@@ -79,9 +79,14 @@ def _candidates(model: NGPModel, r: int) -> torch.Tensor:
     if binary is None:
         return torch.arange(r ** 3)
     g = grid.cfg.resolution
-    occ = binary.view(g, g, g)
+    occ = binary.view(g, g, g).cpu()  # the voxel indices live on the CPU, whatever device the model is on
     idx = (torch.arange(r) * g) // r  # the grid cell of each voxel's centre along one axis
     return torch.nonzero(occ[idx][:, idx][:, :, idx].reshape(-1)).squeeze(1)
+
+
+def _device(model: NGPModel) -> torch.device:
+    """Where the model's field runs (``export --device``): the points go there, the voxels stay on the CPU."""
+    return model.field.encoding.params.device
 
 
 def _unit_points(flat: torch.Tensor, r: int, offset: torch.Tensor) -> torch.Tensor:
@@ -92,25 +97,26 @@ def _unit_points(flat: torch.Tensor, r: int, offset: torch.Tensor) -> torch.Tens
 @torch.no_grad()
 def _density(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig) -> torch.Tensor:
     """Mean density over supersample^3 points per voxel."""
-    s = cfg.supersample
+    s, dev = cfg.supersample, _device(model)
     sub = (torch.stack(torch.meshgrid(*[torch.arange(s)] * 3, indexing="ij"), -1).view(-1, 3).float() + 0.5) / s
     out = torch.zeros(len(flat))
     for a in range(0, len(flat), max(cfg.chunk // len(sub), 1)):
         part = flat[a:a + max(cfg.chunk // len(sub), 1)]
         u = (_unit_points(part, cfg.resolution, torch.zeros(3))[:, None, :] + sub / cfg.resolution).view(-1, 3)
-        out[a:a + len(part)] = model.field.density(model.space.from_unit(u)).view(len(part), -1).mean(1).cpu()
+        out[a:a + len(part)] = model.field.density(model.space.from_unit(u.to(dev))).view(len(part), -1).mean(1).cpu()
     return out
 
 
 @torch.no_grad()
 def _colour(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig) -> torch.Tensor:
     """The field's colour at each voxel's centre, averaged over the view directions (V, 3)."""
-    dirs = fibonacci_directions(cfg.directions)
+    dev = _device(model)
+    dirs = fibonacci_directions(cfg.directions).to(dev)
     out = torch.zeros(len(flat), 3)
     step = max(cfg.chunk // cfg.directions, 1)
     for a in range(0, len(flat), step):
         part = flat[a:a + step]
-        x = model.space.from_unit(_unit_points(part, cfg.resolution, torch.full((3,), 0.5)))
+        x = model.space.from_unit(_unit_points(part, cfg.resolution, torch.full((3,), 0.5)).to(dev))
         xs = x[:, None, :].expand(-1, len(dirs), -1).reshape(-1, 3)
         ds = dirs[None].expand(len(part), -1, -1).reshape(-1, 3)
         _, rgb = model.field(xs, ds)

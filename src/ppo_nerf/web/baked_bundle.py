@@ -18,6 +18,7 @@ import hashlib
 import json
 import math
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -117,13 +118,15 @@ def load_baked(bundle: Path, verify: bool = True) -> tuple[dict, BakedScene]:
         raise BundleError(f"{Path(bundle) / 'manifest.json'}: inconsistent with weights.bin ({e})") from None
 
 
-def export_baked_run(run_dir: Path, output: Path, cfg: BakeConfig, include_source: bool = False) -> ExportSummary:
-    """Bake the run's latest checkpoint into a baked bundle at ``output``."""
+def export_baked_run(run_dir: Path, output: Path, cfg: BakeConfig, include_source: bool = False,
+                     device: Optional[torch.device] = None) -> ExportSummary:
+    """Bake the run's latest checkpoint into a baked bundle at ``output``, its field run on ``device``
+    (the CPU where None)."""
     from ppo_nerf.errors import PPONeRFError
     from ppo_nerf.eval.scene_info import read_scene_info
     from ppo_nerf.pipeline import load_run
 
-    cfg_run, model, step, path = load_run(Path(run_dir), torch.device("cpu"))
+    cfg_run, model, step, path = load_run(Path(run_dir), device or torch.device("cpu"))
     if not isinstance(model, NGPModel):
         raise PPONeRFError(f"{run_dir}: only hash-grid runs bake (this run's field is {cfg_run.model.field_type!r})")
     source = {"method": cfg_run.method, "checkpoint": path.name}
