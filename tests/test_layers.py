@@ -23,7 +23,7 @@ LAYERS = [
     # 2: the components
     ["ppo_nerf.fields", "ppo_nerf.samplers"],
     # 3-5: composed into a model, built from a config, saved and loaded as a run
-    ["ppo_nerf.configs"],
+    ["ppo_nerf.configs", "ppo_nerf.sizes"],
     ["ppo_nerf.models"],
     ["ppo_nerf.checkpoints", "ppo_nerf.pipeline"],
     # 6-9: what is done with runs
