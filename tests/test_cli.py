@@ -128,6 +128,35 @@ def test_cuda_requested_without_cuda(capsys, tiny_scene, tmp_path):
     assert code != 0 and "CUDA" in one_line_error(err)
 
 
+COMPUTING = {"train", "eval", "samplers", "render", "export", "bench", "demo"}
+"""The commands that run the model, each with --device (README: "Every command that runs the model")."""
+
+
+def test_every_command_that_runs_the_model_takes_device_and_the_readme_says_which():
+    import argparse
+    from pathlib import Path
+
+    from ppo_nerf.cli import make_parser
+
+    sub = next(a for a in make_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    with_device = {name for name, p in sub.choices.items() if any("--device" in a.option_strings for a in p._actions)}
+    assert with_device == COMPUTING
+    readme = " ".join((Path(__file__).resolve().parents[1] / "README.md").read_text().split())
+    claim = readme[readme.index("Every command that runs the model takes"):][:700]
+    for name in sub.choices:  # each command named in the sentence, with or without --device as it is
+        assert f"`{name}`" in claim, name
+    assert "The other three run no model and take none: `make-scene`" in claim
+    assert len(sub.choices) == len(COMPUTING) + 3
+
+
+def test_export_device_without_cuda_is_one_line(capsys, trained_run, tmp_path):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    code, _, err = run_cli(capsys, "export", "--run", str(trained_run), "--output", str(tmp_path / "b"),
+                           "--format", "baked", "--device", "cuda")
+    assert code == 2 and "CUDA" in one_line_error(err)
+
+
 def test_make_scene_cli(capsys, tmp_path):
     code, out, _ = run_cli(capsys, "make-scene", "--output", str(tmp_path / "s"), "--resolution", "16", "--views", "4")
     assert code == 0 and (tmp_path / "s" / "transforms_train.json").is_file()
