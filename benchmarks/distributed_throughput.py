@@ -131,10 +131,11 @@ def touched_rows(args) -> dict:
     from ppo_nerf.data.images import composite
     from ppo_nerf.engine.pixels import PixelSampler
     from ppo_nerf.pipeline import build_model, fit_to_scene, load_run
+    from ppo_nerf.sizes import training_sizes
 
     data = load_dataset(args.data, "train", args.downscale)
     models = {}
-    cfg = preset(args.preset)
+    cfg = training_sizes(preset(args.preset), torch.device("cpu"))  # "auto" sizes as a CPU run has them
     cfg.data, cfg.downscale = str(args.data), args.downscale
     cfg, box = fit_to_scene(cfg, data)
     torch.manual_seed(0)

@@ -3,7 +3,7 @@
 #
 #   benchmarks/gpu_smoke.sh [RESULTS_DIR]
 #
-# Trains ngp-occ, ppo-nerf and nerf for STEPS steps on lego; resumes ngp-occ for 50 more; evaluates
+# Trains ngp-occ, ppo-nerf and nerf for STEPS steps on lego; resumes ngp-occ for RESUME_STEPS more; evaluates
 # each run on CUDA and on the CPU and fails where their PSNRs are more than 0.1 dB apart
 # (benchmarks/eval_parity.py); runs `ppo-nerf samplers`, `render` and `export` (neural and baked);
 # times the field (benchmarks/field_throughput.py); counts host syncs per training step
@@ -16,11 +16,11 @@
 # JSONs, parity verdicts, samplers.json, the render). The runs and bundles themselves go to WORK
 # (default: a temporary folder), as they are large.
 #
-# Settings (environment): DEVICE (cuda), STEPS (300), DOWNSCALE (4), EVAL_VIEWS (2), TOL (0.1 dB),
+# Settings (environment): DEVICE (cuda), STEPS (300), RESUME_STEPS (50), DOWNSCALE (4), EVAL_VIEWS (2), TOL (0.1 dB),
 # DATA (lego: $PPO_NERF_LEGO, else $PPO_NERF_DATA/lego, else ../shared/data/lego; where none exists,
 # the procedural scene of `ppo-nerf make-scene` is made and used, and summary.json says so), PYTHON.
 #
-# A dry check without a GPU: DEVICE=cpu STEPS=3 EVAL_VIEWS=1 benchmarks/gpu_smoke.sh /tmp/smoke
+# A dry check without a GPU: DEVICE=cpu STEPS=3 RESUME_STEPS=1 EVAL_VIEWS=1 benchmarks/gpu_smoke.sh /tmp/smoke
 # runs every command on the CPU with a tiny budget (parity then compares the CPU with itself; the
 # sync count is null; torchrun runs two CPU processes).
 #
@@ -39,6 +39,7 @@ ROOT=$(pwd)
 PY=${PYTHON:-python3}
 DEVICE=${DEVICE:-cuda}
 STEPS=${STEPS:-300}
+RESUME_STEPS=${RESUME_STEPS:-50}
 DOWNSCALE=${DOWNSCALE:-4}
 EVAL_VIEWS=${EVAL_VIEWS:-2}
 TOL=${TOL:-0.1}
@@ -68,7 +69,8 @@ step() {
 }
 
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader 2>/dev/null || echo "no nvidia-smi"
-  "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'gpus', torch.cuda.device_count())"
+  "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda,
+             'gpus', torch.cuda.device_count())"
 } >"$RESULTS/gpu.txt" 2>&1
 GPUS=$("$PY" -c "import torch; print(torch.cuda.device_count())" 2>/dev/null || echo 0)
 
@@ -90,7 +92,7 @@ for p in ngp-occ ppo-nerf nerf; do
   step "train-$p" "${NERF[@]}" train --data "$SCENE" --preset "$p" --downscale "$DOWNSCALE" --max-steps "$STEPS" \
     --device "$DEVICE" --output "$RUNS/$p"
 done
-step resume-ngp-occ "${NERF[@]}" train --resume "$RUNS/ngp-occ" --max-steps $((STEPS + 50)) --device "$DEVICE"
+step resume-ngp-occ "${NERF[@]}" train --resume "$RUNS/ngp-occ" --max-steps $((STEPS + RESUME_STEPS)) --device "$DEVICE"
 
 for p in ngp-occ ppo-nerf nerf; do
   for d in "$DEVICE" cpu; do

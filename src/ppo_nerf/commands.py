@@ -176,9 +176,10 @@ def cmd_samplers(args) -> int:
 
     if not (Path(args.run) / "config.json").is_file():
         raise PPONeRFError(f"{args.run}: not a run folder (no config.json)")
+    argv = sys.argv[1:] if args.argv is None else args.argv
     compare_samplers(Path(args.run), Path(args.output), data=args.data, split=args.split, max_views=args.max_views,
-                     device=args.device, render_chunk=args.render_chunk or "auto", command=" ".join(["ppo-nerf"] + list(sys.argv[1:] if args.argv is None
-                                                                             else args.argv)))
+                     device=args.device, render_chunk=args.render_chunk or "auto",
+                     command=" ".join(["ppo-nerf"] + list(argv)))
     print(f"wrote {Path(args.output) / 'samplers.json'} and {Path(args.output) / 'pareto.png'}")
     return 0
 

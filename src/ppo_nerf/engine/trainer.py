@@ -135,8 +135,10 @@ class Trainer:
         self.saver = Checkpointer(cfg.train, self.progress, self.log)
         if cfg.model.field_type == "ngp":  # in the log, not on stderr: a user's error stays one line there
             self.log.line({"step": self.progress.step, "precision": describe(cfg.model.ngp.precision, device)})
-        self.log.line({"step": self.progress.step, "sizes": {"target_samples_per_step": cfg.train.target_samples_per_step,
-                       "max_rays": cfg.train.max_rays, "render_chunk": render_chunk(cfg, device)}})
+        tc = cfg.train  # the sizes this device got (sizes.py), in the log beside the precision
+        self.log.line({"step": self.progress.step, "sizes": {"target_samples_per_step": tc.target_samples_per_step,
+                                                             "max_rays": tc.max_rays,
+                                                             "render_chunk": render_chunk(cfg, device)}})
 
     def train_step(self) -> StepStats:
         """One optimisation step: learning rate, rays, render, loss, backward, Adam, then the grid's

@@ -32,12 +32,12 @@ from ppo_nerf.eval.render import render_view, timed_render_view
 from ppo_nerf.files import write_json
 from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run, resolve_device
-from ppo_nerf.sizes import AUTO, Size
 from ppo_nerf.samplers.base import Sampler
 from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
 from ppo_nerf.samplers.transmittance_rule import TransmittanceRuleSampler
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
+from ppo_nerf.sizes import AUTO, Size
 
 SAMPLERS = ("uniform", "occupancy", "gate", "rule", "policy")
 """The sampler names of samplers.json, in plotting order."""
