@@ -5,7 +5,7 @@
 - bundle bytes, raw and gzipped (-6, what a compressing static host sends), per file and in all;
 - time to first frame: navigation -> first frame on screen and -> `ready`, for the exact camera (one
   full-resolution frame) and for the free view (a reduced-resolution preview first);
-- steady full-resolution frame time at SIZE x SIZE per sampler (``ppoNerf.benchmark``: every tile of a frame,
+- steady full-resolution frame time at SIZE x SIZE per sampler (frame_benchmark.js, injected: every tile of a frame,
   then a one-pixel read-back that waits for the GPU), in rounds that alternate the samplers (uniform: first
   round only), with PSNR and samples per pixel against the PyTorch renderer of the same bundle;
 - the policy once per 2x2 / 4x4 block (--blocks): frame time and PSNR against PyTorch's per-pixel policy;
@@ -34,14 +34,18 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the Playwright driver: tests/headless.py
+from headless import camera_hash, chromium_path, open_browser, open_viewer  # noqa: E402
 from shader_cost import at_800x800_60fps, field_cost, pixel_cost, policy_cost  # noqa: E402
 
 from ppo_nerf.eval.metrics import psnr  # noqa: E402
 from ppo_nerf.eval.render import render_view, single_camera  # noqa: E402
 from ppo_nerf.web.bundle import load_bundle, read_manifest  # noqa: E402
 from ppo_nerf.web.export import export_run  # noqa: E402
-from ppo_nerf.web.headless import camera_hash, chromium_path, open_browser, open_viewer  # noqa: E402
 from ppo_nerf.web.server import BundleServer  # noqa: E402
+
+FRAME_BENCHMARK = Path(__file__).resolve().parent / "frame_benchmark.js"
+"""The frame-time benchmark, injected into the page: the shipped viewer carries no benchmark code."""
 
 STATE = "() => { const s = {...ppoNerf}; delete s.viewer; return JSON.parse(JSON.stringify(s)); }"
 
@@ -96,6 +100,14 @@ class Reference:
         return self.cache[mode]
 
 
+def frame_benchmark(page, frames: int, sampler: str, timeout_s: float) -> dict:
+    """``frames`` whole frames of ``sampler`` timed in the page by frame_benchmark.js (injected on first use)."""
+    page.page.set_default_timeout(timeout_s * 1000)
+    if not page.page.evaluate("() => typeof window.ppoNerfFrameBenchmark === 'function'"):
+        page.page.add_script_tag(content=FRAME_BENCHMARK.read_text())
+    return page.page.evaluate("([n, s]) => ppoNerfFrameBenchmark(n, s)", [frames, sampler])
+
+
 def compare(page, ref, mode: str) -> dict:
     import imageio.v2 as imageio
 
@@ -108,7 +120,7 @@ def compare(page, ref, mode: str) -> dict:
 def steady(page, m, ref, samplers, args) -> list[dict]:
     # Rounds alternate the samplers so that a drift of the (shared, noisy) machine hits them alike; the slow
     # uniform sampler runs in the first round only. Each sampler's last frame is compared with PyTorch as soon as
-    # it is drawn (benchmark() leaves it on screen).
+    # it is drawn (frame_benchmark.js leaves it on screen).
     frames_ms: dict[str, list] = {s: [] for s in samplers}
     spp: dict[str, float] = {}
     checks: dict[str, dict] = {}
@@ -117,7 +129,7 @@ def steady(page, m, ref, samplers, args) -> list[dict]:
             last = args.rounds - 1 if s != "uniform" else 0
             if rnd > last:
                 continue
-            r = page.benchmark(args.uniform_frames if s == "uniform" else args.frames, s, timeout_s=7200)
+            r = frame_benchmark(page, args.uniform_frames if s == "uniform" else args.frames, s, timeout_s=7200)
             frames_ms[s] += r["framesMs"]
             spp[s] = r["samplesPerPixel"]
             if rnd == last:
@@ -140,7 +152,7 @@ def blocks(page, ref, variants, args) -> list[dict]:
     for rnd in range(args.block_rounds):
         for b, d in out:
             page.page.evaluate("([b, d]) => ppoNerf.viewer.setPolicyBlock(b, d)", [b, d])
-            r = page.benchmark(args.block_frames, "ppo", timeout_s=7200)
+            r = frame_benchmark(page, args.block_frames, "ppo", timeout_s=7200)
             out[(b, d)]["frames_ms"] += r["framesMs"]
             out[(b, d)]["samples_per_pixel"] = r["samplesPerPixel"]
             if rnd == args.block_rounds - 1:

@@ -10,13 +10,16 @@ exact first frame and saves the page. docs/captures.md shows the room scene's.
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 from pathlib import Path
 
 from ppo_nerf.web.bundle import read_manifest
 from ppo_nerf.web.export import export_run
-from ppo_nerf.web.headless import camera_hash, open_browser, open_viewer
 from ppo_nerf.web.server import BundleServer
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from headless import camera_hash, open_browser, open_viewer  # noqa: E402  (the Playwright driver: tests/headless.py)
 
 
 def main() -> int:

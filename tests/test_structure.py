@@ -9,6 +9,9 @@ The rules a test can hold, next to test_layers.py's rules about imports:
    hold that same object and register no box of their own.
 5. One home for the volume-rendering maths: alpha from density, transmittance and early termination
    are written in ``rendering.py`` only, and the bin helpers in ``samplers/bins.py`` only.
+8. Product and scaffolding apart (docs/architecture.md, "Product and scaffolding"): nothing under src/
+   imports Playwright, the shipped viewer carries no benchmark hook, the exit codes' numbers are written
+   in ``exit_codes.py`` only, and no function in src/ is over 80 lines.
 """
 
 import ast
@@ -132,3 +135,50 @@ def _definitions() -> dict[str, list[str]]:
 ])
 def test_one_home_per_helper(name, home):
     assert _definitions().get(name) == [home]
+
+
+def _imported_modules(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and not node.level:
+            names.add(node.module or "")
+    return names
+
+
+def test_nothing_installed_imports_playwright():
+    found = [str(p.relative_to(ROOT)) for p in SOURCES
+             if any(m == "playwright" or m.startswith("playwright.") for m in _imported_modules(p))]
+    assert not found, f"Playwright is test and benchmark scaffolding (tests/headless.py), imported by: {found}"
+
+
+def test_the_shipped_viewer_has_no_benchmark_hook():
+    static = ROOT / "web" / "static"
+    files = sorted(p for p in static.iterdir() if p.is_file())
+    assert files, "no web static files found"
+    hooked = [f"{p.name}:{i}" for p in files for i, line in enumerate(p.read_text().splitlines(), 1)
+              if "benchmark" in line.lower()]
+    assert not hooked, f"benchmark code in the shipped viewer (it belongs in benchmarks/frame_benchmark.js): {hooked}"
+    root = ROOT.parents[1]
+    if (root / "benchmarks").is_dir():  # a source checkout: the hook and the driver are where they moved
+        assert (root / "benchmarks" / "frame_benchmark.js").is_file() and (root / "tests" / "headless.py").is_file()
+
+
+def test_exit_code_numbers_live_in_exit_codes():
+    numbers = {130, 143}
+    found = sorted({str(p.relative_to(ROOT)) for p in SOURCES for node in ast.walk(ast.parse(p.read_text()))
+                    if isinstance(node, ast.Constant) and type(node.value) is int and node.value in numbers})
+    assert found == ["exit_codes.py"], f"the exit codes 130/143 written outside exit_codes.py: {found}"
+    defined = sorted(f"{p.relative_to(ROOT)}: {t.id}" for p in SOURCES for node in ast.walk(ast.parse(p.read_text()))
+                     if isinstance(node, ast.Assign) for t in ast.walk(node.targets[0])
+                     if isinstance(t, ast.Name) and t.id.startswith("EXIT_"))
+    assert not defined, f"exit codes defined outside exit_codes.py: {defined}"
+
+
+def test_no_function_over_80_lines():
+    long = sorted(f"{p.relative_to(ROOT)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)"
+                  for p in SOURCES for node in ast.walk(ast.parse(p.read_text()))
+                  if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+                  and node.end_lineno - node.lineno + 1 > 80)
+    assert not long, f"functions over 80 lines: {long}"

@@ -15,8 +15,9 @@ from ppo_nerf.web.bake import BakeConfig
 from ppo_nerf.web.baked_bundle import export_baked_run, load_baked
 from ppo_nerf.web.baked_render import render_baked
 from ppo_nerf.web.bundle import read_manifest
-from ppo_nerf.web.headless import browser_unavailable_reason, camera_hash, open_browser, open_viewer
 from ppo_nerf.web.server import BundleServer
+
+from headless import browser_unavailable_reason, camera_hash, open_browser, open_viewer
 
 REASON = browser_unavailable_reason()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no headless browser: {REASON}")

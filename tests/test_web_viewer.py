@@ -7,6 +7,7 @@ import hashlib
 import io
 import json
 import shutil
+from pathlib import Path
 
 import imageio.v2 as imageio
 import numpy as np
@@ -17,8 +18,9 @@ from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import single_camera
 from ppo_nerf.eval.render import render_view
 from ppo_nerf.web.bundle import decode_tensors, load_bundle, read_manifest, read_tensors
-from ppo_nerf.web.headless import browser_unavailable_reason, camera_hash, launch_another, open_browser, open_viewer
 from ppo_nerf.web.server import BundleServer
+
+from headless import browser_unavailable_reason, camera_hash, launch_another, open_browser, open_viewer
 
 REASON = browser_unavailable_reason()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no headless browser: {REASON}")
@@ -417,6 +419,33 @@ def test_policy_per_block(bundle, server, browser):
     # the dilated mask evaluates at least what the per-pixel policy does, so the image stays close
     assert value >= 30.0, value
     assert state["samplesPerPixel"] >= 0.95 * ref_spp, (state["samplesPerPixel"], ref_spp)
+
+
+FRAME_BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "frame_benchmark.js"
+"""The frame-time benchmark of benchmarks/browser_frame_time.py: injected into the page, not shipped."""
+
+
+def test_injected_frame_benchmark_times_whole_frames(bundle, server, browser):
+    m = read_manifest(bundle)
+    c2w, fov = m["camera"]["c2w"], m["camera"]["fov_x"]
+    w, h = FRAME
+    ref, ref_spp = torch_render(bundle, "occupancy", c2w, w, h, fov)
+    page = open_viewer(browser, server.url + "index.html" + camera_hash(c2w, w, h, fov, "ppo"))
+    try:
+        page.wait_ready(TIMEOUT)
+        assert page.page.evaluate("() => !('benchmark' in ppoNerf) && !('benchmark' in ppoNerf.viewer)")
+        page.page.add_script_tag(content=FRAME_BENCHMARK.read_text())
+        r = page.page.evaluate("() => ppoNerfFrameBenchmark(3, 'occupancy')")
+        img = imageio.imread(io.BytesIO(page.snapshot_png()))[..., :3]
+        state = page.state()
+    finally:
+        page.page.close()
+    assert r["sampler"] == "occupancy" and (r["width"], r["height"]) == (w, h) and len(r["framesMs"]) == 3
+    assert all(ms > 0 for ms in r["framesMs"]) and min(r["framesMs"]) <= r["medianMs"] <= max(r["framesMs"])
+    assert abs(r["samplesPerPixel"] - ref_spp) <= 0.05 * ref_spp, (r["samplesPerPixel"], ref_spp)
+    # the last frame stays on screen: the exact frame of this camera
+    assert float(psnr(torch.from_numpy(img / 255.0), torch.from_numpy(ref / 255.0))) >= MIN_PSNR
+    assert state["sampler"] == "occupancy"
 
 
 def test_embed_page_with_two_viewers(bundle, server, browser):

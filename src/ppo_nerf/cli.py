@@ -1,8 +1,6 @@
 """`ppo-nerf` command line: thin entry points over the library.
 
-Exit codes: 0 done; 1 failure (a run that could not go on, or a bug: one line, `--debug` for the
-traceback); 2 user error (a bad dataset, flag, run folder or checkpoint: a PPONeRFError, one line
-that names the file and the problem); 130 / 143 interrupted by SIGINT / SIGTERM.
+Every error becomes one line and an exit code (exit_codes.py: 1 failure, 2 user error, ...).
 """
 
 from __future__ import annotations
@@ -14,9 +12,9 @@ import traceback
 from pathlib import Path
 from typing import Optional, Sequence
 
-from ppo_nerf.commands import (EXIT_FAILURE, EXIT_SIGINT, EXIT_USER_ERROR, cmd_bench, cmd_demo, cmd_eval,
-                               cmd_export, cmd_make_scene, cmd_process_data, cmd_render, cmd_samplers, cmd_train,
-                               cmd_view)
+from ppo_nerf import exit_codes
+from ppo_nerf.commands import (cmd_bench, cmd_demo, cmd_eval, cmd_export, cmd_make_scene, cmd_process_data,
+                               cmd_render, cmd_samplers, cmd_train, cmd_view)
 from ppo_nerf.errors import PPONeRFError, TrainingError
 
 
@@ -226,8 +224,7 @@ def _add_demo(sub) -> None:
 
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ppo-nerf", description="Fast neural view synthesis with a PPO-trained sampler.",
-                                epilog="exit codes: 0 done, 1 failure, 2 user error, 130/143 interrupted "
-                                       "(SIGINT/SIGTERM)")
+                                epilog=exit_codes.HELP)
     p.add_argument("--debug", action="store_true", help="show the traceback of an error (also PPO_NERF_DEBUG=1)")
     sub = p.add_subparsers(dest="command", required=True)
     _add_make_scene(sub)
@@ -270,22 +267,22 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if debug:
             traceback.print_exc()
         print(f"ppo-nerf {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return exit_codes.USER_ERROR
     except KeyboardInterrupt:
         print(f"ppo-nerf {args.command}: interrupted", file=sys.stderr)
-        return EXIT_SIGINT
+        return exit_codes.SIGINT
     except TrainingError as e:
         if debug:
             traceback.print_exc()
         print(f"ppo-nerf {args.command}: failed: {e}", file=sys.stderr)
-        return EXIT_FAILURE
+        return exit_codes.FAILURE
     except Exception as e:  # a bug, not the user's doing: one line, the traceback on request
         if debug:
             raise
         first = str(e).strip().splitlines()[0] if str(e).strip() else ""
         print(f"ppo-nerf {args.command}: internal error: {type(e).__name__}: {first[:300]} "
               f"(run with --debug for the traceback)", file=sys.stderr)
-        return EXIT_FAILURE
+        return exit_codes.FAILURE
 
 
 if __name__ == "__main__":

@@ -7,9 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+from ppo_nerf import exit_codes
 from ppo_nerf.errors import PPONeRFError
-
-EXIT_DONE, EXIT_FAILURE, EXIT_USER_ERROR, EXIT_SIGINT, EXIT_SIGTERM = 0, 1, 2, 130, 143
 
 
 def cmd_make_scene(args) -> int:
@@ -95,7 +94,7 @@ def resume_config(args):
 
 
 def cmd_train(args) -> int:
-    from ppo_nerf.engine.trainer import EXIT_CODES, train
+    from ppo_nerf.engine.trainer import train
 
     if args.resume is not None:
         cfg, out, resume = resume_config(args), Path(args.resume), True
@@ -119,7 +118,7 @@ def cmd_train(args) -> int:
     finally:
         if preview is not None:
             preview.close()
-    return EXIT_CODES.get(summary["stopped_by"], EXIT_DONE)
+    return exit_codes.BY_SIGNAL.get(summary["stopped_by"], exit_codes.DONE)
 
 
 def cmd_export(args) -> int:

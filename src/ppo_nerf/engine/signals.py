@@ -1,6 +1,6 @@
 """Stopping a run cleanly on SIGINT (Ctrl-C) and SIGTERM (what a scheduler, `timeout` or `kill`
 sends): the first signal asks the loop to stop after the current step, save a checkpoint and exit
-with 130 or 143; a second one exits at once, leaving the last checkpoint as it was (every write
+with 130 or 143 (exit_codes.py); a second one exits at once, leaving the last checkpoint as it was (every write
 is atomic)."""
 
 from __future__ import annotations
@@ -10,6 +10,8 @@ import signal
 import sys
 import threading
 from typing import Optional
+
+from ppo_nerf import exit_codes
 
 NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
 
@@ -35,7 +37,7 @@ class StopRequests:
         if self.signum is not None:
             print(f"\n{NAMES.get(signum, signum)} again: exiting now; the last checkpoint is intact",
                   file=sys.stderr, flush=True)
-            os._exit(128 + signum)
+            os._exit(exit_codes.BY_SIGNAL[NAMES[signum]])
         self.signum = signum
         if not self.quiet:
             print(f"\n{NAMES.get(signum, signum)}: finishing this step and saving a checkpoint "

@@ -29,6 +29,7 @@ from typing import Callable, Optional
 import torch
 from tqdm.auto import tqdm
 
+from ppo_nerf import exit_codes
 from ppo_nerf.checkpoints import save_checkpoint
 from ppo_nerf.configs import RunConfig
 from ppo_nerf.data.dataset import load_dataset
@@ -49,10 +50,6 @@ from ppo_nerf.fields.precision import describe, resolve_precision
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import build_model, fit_to_scene, model_state, restore_model, save_config
-
-EXIT_CODES = {"SIGINT": 130, "SIGTERM": 143}
-"""How `ppo-nerf train` exits after a signal (128 + the signal's number, as shells report it)."""
-
 
 def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
           on_step: Optional[Callable[[int, Model], None]] = None, resume: bool = False,
@@ -278,7 +275,7 @@ class Trainer:
             raise TrainingError(f"{self.run_dir}: stopped at step {p.step} after {streak} non-finite losses or "
                                 f"gradients in a row; the last good checkpoint is "
                                 f"{saved.name if saved else 'none (no step was saved)'}")
-        if stopped_by in EXIT_CODES:
+        if stopped_by in exit_codes.BY_SIGNAL:
             self.say(f"{stopped_by}: stopped at step {p.step}; saved {saved}. Continue with: "
                      f"ppo-nerf train --resume {self.run_dir}")
         elif not self.quiet:

@@ -5,7 +5,6 @@
 //   samplesPerPixel   mean field evaluations per pixel of the last measured frame
 //   sampler           "ppo" | "occupancy" | "uniform"
 //   snapshot()        PNG data URL of the frame on screen at its native size (also the "save image" button)
-//   benchmark(n, sampler?)  renders n full frames, resolves to {medianMs, meanMs, framesMs, samplesPerPixel}
 //   error             the message shown when something failed, else null
 //   gpu               the WebGL renderer string (SwiftShader on a machine without a GPU)
 //   policyWeights     "uniform" (uniform blocks) or "texture": where the policy's weights live
@@ -27,7 +26,6 @@ const api = {
   gpu: null, policyWeights: null, interactiveMs: null, renderScale: null, accumulated: 0, frameBudgetMs: null,
   overBudget: false, frames: 0, timer: null, firstFrameMs: null, readyMs: null, viewer: null,
   snapshot: () => api.viewer.snapshot(),
-  benchmark: (n, s) => api.viewer.benchmark(n, s),
   setSampler: (s) => api.viewer.setSampler(s),
 };
 window.ppoNerf = api;

@@ -43,7 +43,6 @@ export class Scheduler {
     this.overBudget = false;  // the minimum scale was predicted over budget
     this.lastFrameMs = null;  // time of the last finished frame (GPU time where timed)
     this.frames = 0;          // frames finished
-    this.paused = false;      // benchmark() draws instead
   }
 
   /** Forgets the frame in flight (a resize, a lost context); nothing is on screen afterwards. */
@@ -78,7 +77,6 @@ export class Scheduler {
       this.finishBatch(performance.now());
     }
     this.pollReadback();
-    if (this.paused) return;
     // a still frame of a camera that has moved on is not worth finishing; an interactive one is (else a slow GPU
     // would start one after another and finish none)
     if (this.job && this.job.kind !== "interactive" && this.job.version !== this.version) this.job = null;
@@ -207,64 +205,8 @@ export class Scheduler {
     if (frame) this.host.sppDone({ ...frame.tag, samplesPerPixel: meanAlpha(frame) });
   }
 
-  /** n whole full-resolution frames, each waited for, after what is in flight and a warm-up: their times, ms. */
-  async benchmark(n) {
-    this.paused = true;
-    try {
-      while (this.batch) await new Promise((r) => requestAnimationFrame(r)); // the loop finishes what is in flight
-      this.warmUp();
-      const framesMs = [];
-      for (let i = 0; i < n; i++) {
-        framesMs.push(this.drawNow());
-        await new Promise((r) => setTimeout(r, 0));
-      }
-      return framesMs;
-    } finally {
-      this.paused = false;
-    }
-  }
-
   frameOpts() {
     const set = this.host.settings;
     return { block: this.host.sampler === "ppo" ? set.block : 1, dilate: set.dilate, jitter: jitter(0) };
-  }
-
-  /** Runs every pass of the current sampler on one pixel and waits: compiling its programs (and the driver's work
-   * on a first draw) is then not in a timed frame. */
-  warmUp() {
-    const host = this.host;
-    const full = host.fullSize();
-    host.targets.ensure(full.width, full.height);
-    const cam = host.camera(full.width, full.height);
-    const opts = this.frameOpts();
-    for (const pass of host.sampler === "ppo" ? ["policy", "march"] : ["march"]) {
-      host.renderer.draw({ pass, x: 0, y: 0, w: 1, h: 1 }, cam, host.sampler, host.targets, opts);
-    }
-    host.targets.syncWork();
-  }
-
-  /**
-   * Draws one whole full-resolution frame of the current camera now and waits for it (a one-pixel read-back):
-   * benchmark() times frames with it. The frame replaces what is on screen, as the exact frame of this camera.
-   */
-  drawNow() {
-    const host = this.host;
-    const full = host.fullSize();
-    host.targets.ensure(full.width, full.height);
-    const mode = host.sampler;
-    const opts = this.frameOpts();
-    const cam = host.camera(full.width, full.height);
-    this.job = null;
-    const draws = planFrame({ mode, width: full.width, height: full.height, block: opts.block }, this.costs,
-      host.settings.budgetMs);
-    const t0 = performance.now();
-    for (const d of draws) host.renderer.draw(d, cam, mode, host.targets, opts);
-    host.targets.syncWork();
-    const ms = performance.now() - t0;
-    host.targets.accumulate(full.width, full.height, true);
-    this.shown = { version: host.version, kind: "full", scale: 1 };
-    this.version = host.version;
-    this.lastFrameMs = ms;
-    return ms;
   }
 }

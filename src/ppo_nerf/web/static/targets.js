@@ -137,14 +137,6 @@ export class FrameTargets {
     return { width, height, pixels: px };
   }
 
-  /** Waits for the GPU to finish the work frame (a one-pixel read-back): benchmark() times frames with it. */
-  syncWork() {
-    const gl = this.gl;
-    gl.bindFramebuffer(gl.READ_FRAMEBUFFER, this.work.fb);
-    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));
-    gl.bindFramebuffer(gl.READ_FRAMEBUFFER, null);
-  }
-
   freeTargets() {
     const gl = this.gl;
     for (const t of this.textures) gl.deleteTexture(t);

@@ -17,7 +17,7 @@ import { fetchManifest, fetchWeights, Tensors } from "./loader.js";
 import { checkKind, makeRenderer } from "./baked.js";
 import { Scheduler } from "./scheduler.js";
 import { FrameTargets, framePng } from "./targets.js";
-import { GpuTimer, meanAlpha, PixelReadback } from "./timing.js";
+import { GpuTimer, PixelReadback } from "./timing.js";
 
 export const DEFAULTS = {
   sampler: null,          // "ppo" | "occupancy" | "uniform"; null: the bundle's own
@@ -321,22 +321,6 @@ export class Viewer extends EventTarget {
 
   /** PNG data URL of the frame on screen at its native size (synchronous: a read-back on request only). */
   snapshot() { return framePng(this.targets.readShown()); }
-
-  /** Renders n full-resolution frames, each waited for; resolves to {medianMs, meanMs, framesMs, samplesPerPixel, ...}. */
-  async benchmark(n = 10, sampler = null) {
-    if (sampler) this.setSampler(sampler);
-    const framesMs = await this.scheduler.benchmark(n);
-    this.present();
-    const full = this.fullSize();
-    this.last = full;
-    this.samplesPerPixel = meanAlpha(this.targets.readShown());
-    const sorted = [...framesMs].sort((a, b) => a - b);
-    const mid = sorted.length >> 1;
-    const medianMs = sorted.length % 2 ? sorted[mid] : 0.5 * (sorted[mid - 1] + sorted[mid]);
-    this.emit("stats", this.stats);
-    return { sampler: this.sampler, medianMs, meanMs: framesMs.reduce((a, b) => a + b, 0) / n, framesMs,
-      samplesPerPixel: this.samplesPerPixel, width: full.width, height: full.height };
-  }
 
   /** Swaps in new weights (a live bundle's next export); throws, keeping the old ones, where they cannot show. */
   async replaceWeights(m) {

@@ -1,6 +1,8 @@
-"""Drive the viewer in headless Chromium (Python Playwright): one frame, or a frame-time benchmark.
+"""Drive the viewer in headless Chromium (Python Playwright): open a tab, wait for a frame, read it back.
 
-Used by the browser tests and ``benchmarks/browser_frame_time.py``. Needs the ``browser`` extra
+Scaffolding, not the product: used by the browser tests (``from headless import ...``, pytest puts
+tests/ on the path) and by the browser scripts in benchmarks/ (which put tests/ on the path), and not
+installed with the package. Needs the ``browser`` extra
 (``pip install -e ".[browser]"``) and a Chromium: Debian's ``/usr/bin/chromium`` by default, or the
 one named by ``PPO_NERF_CHROMIUM``. Rendering is on the CPU through SwiftShader unless the machine
 has a GPU that Chromium will use.
@@ -85,10 +87,6 @@ class ViewerPage:
     def snapshot_png(self) -> bytes:
         url = self.page.evaluate("() => ppoNerf.snapshot()")
         return base64.b64decode(url.split(",", 1)[1])
-
-    def benchmark(self, frames: int, sampler: str, timeout_s: float) -> dict:
-        self.page.set_default_timeout(timeout_s * 1000)
-        return self.page.evaluate("([n, s]) => ppoNerf.benchmark(n, s)", [frames, sampler])
 
     def screenshot(self, path: Path) -> None:
         self.page.screenshot(path=str(path))
