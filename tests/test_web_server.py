@@ -415,14 +415,29 @@ def test_idle_and_trickling_clients_are_cut_off(bundle):
             assert closed and time.monotonic() - start < 3
 
 
+def hog(port: int, target: str = "/big.bin") -> socket.socket:
+    """A client that asks for ``target`` and never reads: its worker stays busy sending."""
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect(("127.0.0.1", port))
+    s.sendall(f"GET {target} HTTP/1.1\r\nHost: localhost\r\n\r\n".encode())
+    return s
+
+
+def big_file(bundle: Path) -> None:
+    with open(bundle / "big.bin", "wb") as f:
+        f.truncate(64 * 1024 * 1024)  # sparse: more than any socket buffers hold, no disk used
+
+
 def test_beyond_max_connections_gets_503(bundle):
+    big_file(bundle)
     with BundleServer(bundle, port=0, max_connections=1) as srv:
-        hog = socket.create_connection(("127.0.0.1", srv.port))
-        time.sleep(0.2)  # let the hog take the only slot
+        busy = hog(srv.port)
         try:
+            assert status_of(busy.recv(4096)) == 200  # it holds the only worker while the server sends
             assert status_of(get(srv.port, "/")) == 503
         finally:
-            hog.close()
+            busy.close()
         time.sleep(0.2)
         assert fetch(srv.url)[2] == INDEX
 
@@ -437,7 +452,8 @@ def wait_until_served(port: int, within: float) -> float:
         time.sleep(0.05)
 
 
-def test_connection_flood_starts_no_thread_beyond_the_limit(bundle):
+def test_request_flood_starts_no_thread_beyond_the_limit(bundle):
+    big_file(bundle)
     limit, extra = 4, 40
     with BundleServer(bundle, port=0, max_connections=limit) as srv:
         time.sleep(0.1)
@@ -445,27 +461,49 @@ def test_connection_flood_starts_no_thread_beyond_the_limit(bundle):
         start = time.monotonic()
         socks = []
         try:
-            for _ in range(limit + extra):  # none of them sends anything
-                socks.append(socket.create_connection(("127.0.0.1", srv.port), timeout=5))
+            for _ in range(limit + extra):  # every one asks for big.bin and reads only its first reply bytes
+                socks.append(hog(srv.port))
                 peak = max(peak, threading.active_count())
             replies = {s: b"" for s in socks}
             while sum(r.endswith(b"\n503 Service Unavailable\n") for r in replies.values()) < extra:
-                assert time.monotonic() - start < 3, "the connections beyond the limit got no 503"
-                for s in select.select(socks, [], [], 0.1)[0]:
-                    replies[s] += s.recv(4096)
+                assert time.monotonic() - start < 3, "the requests beyond the limit got no 503"
+                unread = [s for s, r in replies.items() if not r.endswith(b"\n503 Service Unavailable\n")]
+                for s in select.select(unread, [], [], 0.1)[0]:
+                    if not replies[s].startswith(b"HTTP/1.1 200"):
+                        replies[s] += s.recv(4096)
                 peak = max(peak, threading.active_count())
             assert sum(status_of(r) == 503 for r in replies.values() if r) == extra
-            assert sum(r == b"" for r in replies.values()) == limit  # the served ones, still waiting
-            assert peak <= before + limit  # one thread per slot, none for the refused
+            assert sum(r.startswith(b"HTTP/1.1 200") for r in replies.values()) <= limit  # served, still sending
+            assert peak <= before + limit  # one thread per worker, none for the refused
         finally:
             for s in socks:
                 s.close()
         assert wait_until_served(srv.port, 3) < 3
 
 
+def test_silent_connections_hold_no_worker(bundle):
+    """200 connections that open and send nothing (a slow-loris crowd) take no worker and start no thread:
+    a normal request still gets 200 within a few seconds, and the silent ones are cut at the head deadline."""
+    with BundleServer(bundle, port=0, max_connections=4, client_timeout=3) as srv:
+        time.sleep(0.1)
+        before = threading.active_count()
+        silent = [socket.create_connection(("127.0.0.1", srv.port), timeout=5) for _ in range(200)]
+        try:
+            start = time.monotonic()
+            for _ in range(8):  # more than the workers: none of them is held by the silent crowd
+                response = get(srv.port, "/")
+                assert status_of(response) == 200 and body_of(response) == INDEX
+            assert time.monotonic() - start < 3
+            assert threading.active_count() <= before + 4
+            assert all(s.recv(1) == b"" for s in silent[:5])  # cut at the deadline, with no reply
+            assert time.monotonic() - start < 6
+        finally:
+            for s in silent:
+                s.close()
+
+
 def test_slow_reader_is_cut_and_its_slot_freed(bundle):
-    with open(bundle / "big.bin", "wb") as f:
-        f.truncate(64 * 1024 * 1024)  # sparse: more than any socket buffers hold, no disk used
+    big_file(bundle)
     with BundleServer(bundle, port=0, max_connections=1, client_timeout=30, connection_timeout=30,
                       min_send_rate=64 * 1024, rate_window=0.75) as srv:
         s = socket.socket()
