@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))  # run from
 from ppo_nerf.encodings import hash_grid_fast  # noqa: E402
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding  # noqa: E402
 from ppo_nerf.encodings.spherical_harmonics import sh_encode  # noqa: E402
-from ppo_nerf.engine.optim import adam  # noqa: E402
+from ppo_nerf.adam import adam  # noqa: E402
 from ppo_nerf.fields.fused_mlp import fused_mlp, reference_mlp  # noqa: E402
 from ppo_nerf.fields.precision import cpu_bf16_flags, cpu_has_bf16_units  # noqa: E402
 

@@ -78,7 +78,7 @@ def test_a_cuda_forward_builds_no_extension(monkeypatch):
 
 
 def test_fused_adam_steps_on_cuda():
-    from ppo_nerf.engine.optim import adam
+    from ppo_nerf.adam import adam
 
     p = torch.nn.Parameter(torch.ones(8, device="cuda"))
     opt = adam([p], lr=0.1)

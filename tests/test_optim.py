@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from ppo_nerf.configs import preset
-from ppo_nerf.engine.optim import adam, budget_progress, lr_scale, make_optimizer, set_lr
+from ppo_nerf.adam import adam
+from ppo_nerf.engine.optim import budget_progress, lr_scale, make_optimizer, set_lr
 from ppo_nerf.mlp import mlp
 from ppo_nerf.pipeline import build_model
 
@@ -33,7 +34,7 @@ def test_adam_falls_back_where_fused_is_unsupported():
 def test_adam_falls_back_where_this_torch_has_no_fused_step(monkeypatch):
     """torch 2.3 has no fused Adam on the CPU (README: any torch >= 2.3): simulated by an Adam that
     refuses ``fused=True`` as 2.3's does, the optimiser is the default one and still steps."""
-    from ppo_nerf.engine import optim
+    from ppo_nerf import adam as optim
 
     real = torch.optim.Adam
 

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from ppo_nerf import collectives
+from ppo_nerf.adam import adam
 from ppo_nerf.encodings.frequency import frequency_encode
 from ppo_nerf.mlp import mlp
 from ppo_nerf.rays import RayBundle, points_along
@@ -60,15 +61,6 @@ class PPORollout:
     """The share of the batch's rays that were exploration rays (logged)."""
 
 
-def fused_if_available() -> dict:
-    """``{"fused": True}`` where this torch has a fused Adam for CPU tensors (2.4 and later), else nothing."""
-    try:
-        torch.optim.Adam([nn.Parameter(torch.zeros(1))], fused=True)
-    except (RuntimeError, TypeError, ValueError):
-        return {}
-    return {"fused": True}
-
-
 class PPOAgent(nn.Module):
     """A policy (actor) that reads a ray's state and outputs one Bernoulli logit per interval, a critic
     for its value, and their own Adam (the field's optimiser never sees them)."""
@@ -85,8 +77,8 @@ class PPOAgent(nn.Module):
             self.actor[-1].bias.fill_(math.log(cfg.init_rate / (1 - cfg.init_rate)))
         self.critic = mlp(self.state_dim, 64, 2, 1, out_gain=1.0)
         # fused where torch has it: its step skips a non-finite minibatch without a host sync (rl/ppo.py)
-        self.optimizer = torch.optim.Adam(list(self.actor.parameters()) + list(self.critic.parameters()),
-                                          lr=cfg.lr, eps=1e-5, **fused_if_available())
+        self.optimizer = adam(list(self.actor.parameters()) + list(self.critic.parameters()),
+                              lr=cfg.lr, betas=(0.9, 0.999), eps=1e-5)
 
     def states(self, rays: RayBundle, occupied: torch.Tensor, grid_alpha: torch.Tensor) -> torch.Tensor:
         """Policy input (R, D): Fourier(origin, L=10), Fourier(direction, L=4)[, grid bits or alphas]."""
