@@ -239,3 +239,23 @@ def test_extension_build_is_named_after_its_sources_and_flags(tmp_path):
     assert hash_grid_fast.build_name([str(src)], ["-O2"]) != name  # other flags: another build
     src.write_text("int f() { return 2; }\n")
     assert hash_grid_fast.build_name([str(src)], ["-O3"]) != name  # another checkout's source: another build
+
+
+def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatch):
+    """torch waits on the build folder's lock for as long as it exists: one left by a killed process
+    would hang every later load, so a lock older than any build is removed (a young one is a build)."""
+    import os
+    import time
+
+    import torch.utils.cpp_extension as ext
+
+    monkeypatch.setattr(ext, "_get_build_directory", lambda name, verbose: str(tmp_path))
+    lock = tmp_path / "lock"
+    lock.touch()
+    hash_grid_fast._clear_stale_lock("x")
+    assert lock.exists()
+    old = time.time() - hash_grid_fast.STALE_LOCK_SECONDS - 5
+    os.utime(lock, (old, old))
+    hash_grid_fast._clear_stale_lock("x")
+    assert not lock.exists()
+    hash_grid_fast._clear_stale_lock("x")  # no lock: nothing to do

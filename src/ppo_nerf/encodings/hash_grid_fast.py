@@ -30,6 +30,7 @@ import logging
 import os
 import shutil
 import threading
+import time
 from typing import Any
 
 import torch
@@ -81,8 +82,10 @@ def load_extension(verbose: bool = False) -> Any:
             if torch.backends.openmp.is_available():
                 flags.append("-fopenmp")
             ldflags = ["-fopenmp"] if "-fopenmp" in flags else []
+            name = build_name([source], flags + ldflags)
+            _clear_stale_lock(name)
             _EXT = load(
-                name=build_name([source], flags + ldflags),
+                name=name,
                 sources=[source],
                 extra_cflags=flags,
                 extra_ldflags=ldflags,
@@ -93,6 +96,31 @@ def load_extension(verbose: bool = False) -> Any:
             _EXT_ERROR = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
             logger.warning("hash grid: C++ extension unavailable (%s); using the torch fast path", _EXT_ERROR)
         return _EXT
+
+
+STALE_LOCK_SECONDS = 300.0
+"""A build lock older than this is taken for one left by a killed process (a build takes 30-90 s)."""
+
+
+def _clear_stale_lock(name: str) -> None:
+    """Remove the build folder's ``lock`` where it is older than ``STALE_LOCK_SECONDS``.
+
+    torch takes that lock on every load of the extension, a cached build included, and waits for
+    as long as the file exists: a process killed (SIGKILL, a timeout) while it held the lock left
+    every later process waiting forever."""
+    try:
+        from torch.utils.cpp_extension import _get_build_directory
+
+        lock = os.path.join(_get_build_directory(name, verbose=False), "lock")
+        age = time.time() - os.path.getmtime(lock)
+    except Exception:  # no lock (the usual case), or a torch without this helper
+        return
+    if age > STALE_LOCK_SECONDS:
+        logger.warning("hash grid: removing a stale build lock %s (%.0f s old)", lock, age)
+        try:
+            os.remove(lock)
+        except OSError:
+            pass
 
 
 def extension_error() -> str | None:

@@ -52,6 +52,7 @@ from ppo_nerf.models import Model
 from ppo_nerf.pipeline import build_model, fit_to_scene, model_state, restore_model, save_config
 from ppo_nerf.sizes import render_chunk, training_sizes
 
+
 def train(cfg: RunConfig, run_dir: Path, quiet: bool = False,
           on_step: Optional[Callable[[int, Model], None]] = None, resume: bool = False,
           overwrite: bool = False) -> dict:

@@ -118,33 +118,34 @@ def ppo_loss(logits: torch.Tensor, values: torch.Tensor, bits: torch.Tensor, old
 
 @torch.no_grad()
 def ppo_loss_grad(logits: torch.Tensor, values: torch.Tensor, bits: torch.Tensor, old_log_prob: torch.Tensor,
-                  adv: torch.Tensor, returns: torch.Tensor, m: torch.Tensor, cfg: PPOConfig
-                  ) -> tuple[MinibatchLoss, torch.Tensor, torch.Tensor]:
+                  adv: torch.Tensor, returns: torch.Tensor, m: torch.Tensor, cfg: PPOConfig,
+                  count: Optional[torch.Tensor] = None) -> tuple[MinibatchLoss, torch.Tensor, torch.Tensor]:
     """``ppo_loss`` (without its graph) and its gradients with respect to the logits (B, K) and the
     values (B,), in closed form: about a third of the kernels of autograd's walk back through the
     loss (the backward then runs through the two networks alone; tests hold it equal to autograd).
+    ``bits`` may be given as floats; ``count``: ``m.sum()`` where the caller has it.
 
-    With s = sigmoid(l): d log pi(b) / dl = b - s and dH / dl = -l s (1 - s). The surrogate
-    max(-A r, -A clip(r)) has slope -A in r wherever the unclipped branch is the larger or the two
-    are equal (r inside the clip range), and 0 where the clipped branch is the larger."""
-    denom = m.sum().clamp_min(1.0)
-    s = torch.sigmoid(logits)
+    With s = sigmoid(l): log pi(b) = b l - softplus(l), so d log pi(b) / dl = b - s, and
+    dH / dl = -l s (1 - s). The surrogate max(-A r, -A clip(r)) has slope -A in r wherever the
+    unclipped branch is the larger or the two are equal (r inside the clip range), and 0 where the
+    clipped branch is the larger."""
+    w = m / (m.sum() if count is None else count).clamp_min(1.0)  # (B, K) each valid bit's share of the means
+    s, sp = torch.sigmoid(logits), F.softplus(logits)
     b = bits.to(logits.dtype)
-    log_ratio = -F.binary_cross_entropy_with_logits(logits, b, reduction="none") - old_log_prob
+    log_ratio = b * logits - sp - old_log_prob
     ratio = log_ratio.exp()
     neg_adv = -adv
     pg1 = neg_adv * ratio
     pg2 = neg_adv * ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip)
-    w = m / denom  # (B, K) each valid bit's share of the masked means
     policy_loss = (torch.maximum(pg1, pg2) * w).sum()
-    entropy_bits = F.softplus(logits) - logits * s
-    entropy = (entropy_bits * w).sum()
+    entropy = ((sp - logits * s) * w).sum()
     err = values - returns
     value_loss = 0.5 * err.square().mean()
     loss = policy_loss - cfg.entropy_coef * entropy + cfg.value_coef * value_loss
-    approx_kl = ((ratio - 1 - log_ratio) * w).sum()
-    clipfrac = (((ratio - 1.0).abs() > cfg.clip) * w).sum()
-    slope = torch.where(pg1 >= pg2, neg_adv, torch.zeros_like(adv))  # d surrogate / d r
+    r1 = ratio - 1.0
+    approx_kl = ((r1 - log_ratio) * w).sum()
+    clipfrac = ((r1.abs() > cfg.clip) * w).sum()
+    slope = neg_adv * (pg1 >= pg2)  # d surrogate / d r
     grad_logits = w * (slope * ratio * (b - s) + cfg.entropy_coef * logits * s * (1 - s))
     grad_values = err * (cfg.value_coef / values.shape[0])
     return MinibatchLoss(loss, policy_loss, value_loss, entropy, approx_kl, clipfrac), grad_logits, grad_values
@@ -193,7 +194,7 @@ def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[
     n, dev = batch.states.shape[0], batch.states.device
     mb = max(1, n // cfg.minibatches)
     fused = _fused(optimizer)
-    valid = batch.valid.float()  # (R, K), once for every minibatch
+    valid, bits = batch.valid.float(), batch.bits.float()  # (R, K), once for every minibatch
     sums = torch.zeros(len(STATS), device=dev)  # (5,) over the applied minibatches
     applied = torch.zeros((), device=dev)
     kl_before, applied_before = sums[3].clone(), applied.clone()
@@ -208,24 +209,25 @@ def ppo_update(actor: Callable[[torch.Tensor], torch.Tensor], critic: Callable[[
         for start in range(0, n, mb):
             idx = perm[start:start + mb]
             states, m = batch.states[idx], valid[idx]
-            adv = batch.adv[idx]
+            count, adv = m.sum(), batch.adv[idx]
             if cfg.normalize_advantages:
-                adv = normalized_advantages(adv, m, m.sum(), cfg.center_advantages)
+                adv = normalized_advantages(adv, m, count, cfg.center_advantages)
             logits, values = actor(states), critic(states)  # (B, K), (B,)
-            terms, grad_logits, grad_values = ppo_loss_grad(logits, values, batch.bits[idx], batch.old_log_prob[idx],
-                                                            adv, batch.returns[idx], m, cfg)
+            terms, grad_logits, grad_values = ppo_loss_grad(logits, values, bits[idx], batch.old_log_prob[idx],
+                                                            adv, batch.returns[idx], m, cfg, count)
             optimizer.zero_grad(set_to_none=True)
             tried += 1
             torch.autograd.backward([logits, values], [grad_logits, grad_values])
-            ok = torch.isfinite(terms.loss) & torch.isfinite(clip_grad_norms_(groups, cfg.max_grad_norm))
+            grad_norm = clip_grad_norms_(groups, cfg.max_grad_norm)
+            step_stats = torch.stack([terms.policy_loss, terms.value_loss, terms.entropy, terms.approx_kl,
+                                      terms.clipfrac, terms.loss, grad_norm])
+            ok = torch.isfinite(step_stats).all()
             if fused:
                 optimizer.found_inf = (~ok).float()  # the fused step skips itself where this is 1
             elif not bool(ok):  # another optimiser cannot skip on the device: a sync per minibatch
                 continue
             optimizer.step()
-            step_stats = torch.stack([terms.policy_loss, terms.value_loss, terms.entropy, terms.approx_kl,
-                                      terms.clipfrac])
-            sums += torch.where(ok, step_stats, torch.zeros_like(step_stats))
+            sums += torch.where(ok, step_stats[:len(STATS)], 0.0)
             applied += ok
     if fused:
         optimizer.found_inf = None

@@ -24,6 +24,7 @@ from torch import nn
 from ppo_nerf import collectives
 from ppo_nerf.adam import adam
 from ppo_nerf.encodings.frequency import frequency_encode
+from ppo_nerf.fields.fused_mlp import fused_mlp
 from ppo_nerf.mlp import mlp
 from ppo_nerf.rays import RayBundle, points_along
 from ppo_nerf.rendering import alpha_from_density
@@ -90,11 +91,13 @@ class PPOAgent(nn.Module):
             parts.append(grid_alpha.clamp(0.0, 1.0))
         return torch.cat(parts, -1)
 
+    # Through the field's fused MLP node (fields/fused_mlp.py, the nn.Sequential its reference): one
+    # autograd node per network, about half the kernels of a PPO minibatch's forward and backward.
     def logits(self, states: torch.Tensor) -> torch.Tensor:
-        return self.actor(states)  # (R, K)
+        return fused_mlp(self.actor, states)  # (R, K)
 
     def value(self, states: torch.Tensor) -> torch.Tensor:
-        return self.critic(states)[:, 0]  # (R,)
+        return fused_mlp(self.critic, states)[:, 0]  # (R,)
 
     def training_state(self) -> dict:
         """What resuming needs beyond the state dict: the agent's Adam."""
