@@ -237,6 +237,10 @@ def test_extension_build_is_named_after_its_sources_and_flags(tmp_path):
     assert name.startswith("ppo_nerf_hash_grid_") and name.isidentifier()
     assert hash_grid_fast.build_name([str(src)], ["-O3"]) == name  # stable: built once per source
     assert hash_grid_fast.build_name([str(src)], ["-O2"]) != name  # other flags: another build
+    other = tmp_path / "checkout2" / src.name
+    other.parent.mkdir()
+    other.write_bytes(src.read_bytes())
+    assert hash_grid_fast.build_name([str(other)], ["-O3"]) != name  # another checkout: its own build
     src.write_text("int f() { return 2; }\n")
     assert hash_grid_fast.build_name([str(src)], ["-O3"]) != name  # another checkout's source: another build
 

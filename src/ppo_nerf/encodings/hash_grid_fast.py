@@ -49,9 +49,13 @@ def build_name(sources: list[str], flags: list[str]) -> str:
     """The extension's module name: a hash of its sources, flags and torch version.
 
     torch caches a build by name only; one fixed name made two checkouts with different sources
-    overwrite (and rebuild) each other's copy, and could even load a stale one."""
+    overwrite (and rebuild) each other's copy, and could even load a stale one; the sources' paths
+    are hashed as well (see below)."""
     h = hashlib.sha256()
     for path in sources:
+        # the path too: torch's ninja file names the sources by path, so two checkouts with the
+        # same sources under one name rebuilt each other's copy (30-90 s) whenever they alternated
+        h.update(os.path.abspath(path).encode() + b"\0")
         with open(path, "rb") as f:
             h.update(f.read())
     h.update("\0".join(flags + [torch.__version__]).encode())

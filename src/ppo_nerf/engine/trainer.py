@@ -34,6 +34,7 @@ from ppo_nerf.checkpoints import save_checkpoint
 from ppo_nerf.configs import RunConfig
 from ppo_nerf.data.dataset import load_dataset
 from ppo_nerf.data.images import composite
+from ppo_nerf.encodings.hash_grid import HashGridEncoding
 from ppo_nerf.engine import distributed
 from ppo_nerf.engine import state as train_state
 from ppo_nerf.engine.checkpointer import Checkpointer, resume_point
@@ -99,6 +100,9 @@ class Trainer:
         if cfg.model.field_type == "ngp":  # "auto" saved resolved, so eval and --resume run what training ran
             cfg.model.ngp.precision = resolve_precision(cfg.model.ngp.precision, device)
         self.model = model = build_model(cfg, self.box).to(device).train()
+        for enc in model.modules():  # on the CPU, the C++ hash grid is built (or loaded) here, not in the clock
+            if isinstance(enc, HashGridEncoding):
+                enc.backend_for(device)
         self.optimizer = make_optimizer(model, cfg.train)
         self.progress = train_state.Progress(n_rays=cfg.train.initial_rays)
         self.last_saved: Optional[Path] = None
