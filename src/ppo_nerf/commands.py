@@ -38,8 +38,7 @@ def _set_budget(cfg, args) -> None:
         cfg.train.max_steps = args.max_steps
         cfg.train.max_time = args.max_time
     elif args.max_time is not None:
-        cfg.train.max_steps = 10 ** 9  # the time budget decides
-        cfg.train.max_time = args.max_time
+        cfg.train.budget_by_time(args.max_time)
     if args.keep_every is not None:
         cfg.train.keep_every = args.keep_every
     if args.checkpoint_seconds is not None:
@@ -222,7 +221,7 @@ def cmd_demo(args) -> int:
     print(f"[2/5] training {args.preset} for {args.max_time:.0f} s on {args.device} -> {run}")
     cfg = preset(args.preset)
     cfg.data, cfg.device = str(scene), args.device
-    cfg.train.max_steps, cfg.train.max_time = 10 ** 9, args.max_time
+    cfg.train.budget_by_time(args.max_time)
     train(cfg, run)
     print("[3/5] evaluating on the test views")
     report = evaluate(run, run / "eval" / "test.json", device=args.device)

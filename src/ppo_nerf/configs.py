@@ -58,6 +58,10 @@ class ModelConfig:
     ``aabb_scale`` is above 1, the inner box then the scale-1 box) and saves the choice."""
 
 
+STEPS_TIME_DECIDES = 10 ** 9
+"""``max_steps`` of a run that only its time budget ends (``TrainConfig.budget_by_time``)."""
+
+
 @dataclass
 class TrainConfig:
     """The optimisation: budget, learning rate and its schedule, batch sizing, logging, checkpoints."""
@@ -108,6 +112,11 @@ class TrainConfig:
     """Rays per chunk when rendering whole images (speed and memory only, never the image);
     "auto" stays "auto" in config.json and means the rendering process's device: 4096 on a CPU,
     2^18 on CUDA (2^14 for the nerf field; sizes.py)."""
+
+    def budget_by_time(self, seconds: float) -> None:
+        """Train for ``seconds`` of wall-clock time, whatever the step count: the step budget is set
+        past any run's reach (``STEPS_TIME_DECIDES``)."""
+        self.max_steps, self.max_time = STEPS_TIME_DECIDES, seconds
 
 
 @dataclass
