@@ -27,6 +27,7 @@ import json
 import sys
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -105,26 +106,26 @@ def _project_site() -> str:
     return "?"
 
 
-def counting_config(preset_name: str, data: Path, steps: int, small: bool):
-    """The preset on ``data`` for ``steps`` steps on the CPU, quiet: no validation or checkpoint by time
-    during the run (their count would depend on the clock), one log line per 50 steps as a run has."""
-    from ppo_nerf.configs import preset
-
-    cfg = preset(preset_name)
-    cfg.data, cfg.device = str(data), "cpu"
-    cfg.train.max_steps = steps
+def quiet_clock(cfg):
+    """``cfg`` made clock-free for counting: no validation or checkpoint by time during the run (their
+    count would depend on the clock), one log line per 50 steps as a preset's run has."""
     cfg.train.val_every_seconds = 1e9
     cfg.train.checkpoint_seconds = 0.0
     cfg.train.checkpoint_every = 0
-    if small:  # test size: the op counts of a step do not depend on the batch, its time does
-        cfg.train.target_samples_per_step = 1 << 13
-        cfg.train.initial_rays = 128
-        cfg.model.ngp.grid.log2_hashmap_size = 14
-        cfg.model.sampler.occupancy.resolution = 32
-        cfg.model.sampler.ppo.occupancy.resolution = 32
-        cfg.model.sampler.ppo.rollout_rays = 256
-        cfg.model.ngp.precision = "fp32"
+    cfg.train.log_every = 50
     return cfg
+
+
+def preset_config(preset_name: str, data: Path) -> Callable[[int], object]:
+    """``steps -> config``: the preset at its own sizes on ``data``, on the CPU."""
+    from ppo_nerf.configs import preset
+
+    def make(steps: int):
+        cfg = preset(preset_name)
+        cfg.data, cfg.device = str(data), "cpu"
+        cfg.train.max_steps = steps
+        return cfg
+    return make
 
 
 def count_run(cfg, trace: bool = False) -> SyncCounter:
@@ -137,17 +138,16 @@ def count_run(cfg, trace: bool = False) -> SyncCounter:
     return counter
 
 
-def per_step(preset_name: str, data: Path, short: int = 10, long: int = 40, small: bool = False,
-             trace: bool = False) -> dict:
-    """Ops and syncs per step: (long run - short run) / (long - short), with the syncs by op and
-    (``trace``) the sites that sync most."""
-    a = count_run(counting_config(preset_name, data, short, small), trace)
-    b = count_run(counting_config(preset_name, data, long, small), trace)
+def per_step(make_config: Callable[[int], object], short: int = 10, long: int = 40, trace: bool = False) -> dict:
+    """Ops and syncs per step: (long run - short run) / (long - short) of ``make_config(steps)``, made
+    clock-free (``quiet_clock``), with the syncs by op and (``trace``) the sites that sync most."""
+    a = count_run(quiet_clock(make_config(short)), trace)
+    b = count_run(quiet_clock(make_config(long)), trace)
     n = long - short
     by_op = {k: (b.syncs_by_op[k] - a.syncs_by_op[k]) / n for k in b.syncs_by_op | a.syncs_by_op}
     sites = {f"{op} at {site}": (b.sites[(op, site)] - a.sites[(op, site)]) / n for op, site in b.sites | a.sites}
     op_sites = {site: (b.op_sites[site] - a.op_sites[site]) / n for site in b.op_sites | a.op_sites}
-    return {"preset": preset_name, "steps": [short, long], "ops_per_step": (b.ops - a.ops) / n,
+    return {"steps": [short, long], "ops_per_step": (b.ops - a.ops) / n,
             "op_sites": {k: v for k, v in sorted(op_sites.items(), key=lambda kv: -kv[1]) if v},
             "syncs_per_step": (b.syncs - a.syncs) / n,
             "syncs_by_op": {k: v for k, v in sorted(by_op.items(), key=lambda kv: -kv[1]) if v},
@@ -159,7 +159,6 @@ def main() -> None:
     ap.add_argument("--presets", nargs="+", default=["ngp-occ", "ppo-nerf", "nerf"])
     ap.add_argument("--short", type=int, default=10, help="steps of the short run")
     ap.add_argument("--long", type=int, default=40, help="steps of the long run")
-    ap.add_argument("--small", action="store_true", help="test sizes (fewer samples per step)")
     ap.add_argument("--show", type=int, default=0, help="print the N sites that sync most")
     ap.add_argument("--out", type=Path, help="write the results as JSON here")
     args = ap.parse_args()
@@ -169,7 +168,7 @@ def main() -> None:
         scene = make_scene(Path(tmp) / "scene", n_train=24, n_val=2, n_test=2, resolution=64, seed=0)
         results = []
         for name in args.presets:
-            r = per_step(name, scene, args.short, args.long, args.small, trace=args.show > 0)
+            r = {"preset": name, **per_step(preset_config(name, scene), args.short, args.long, trace=args.show > 0)}
             print(f"{name}: {r['ops_per_step']:.0f} aten ops, {r['syncs_per_step']:.1f} host syncs per step")
             for site, n in list(r["sites"].items())[:args.show]:
                 print(f"  {n:7.2f}  {site}")

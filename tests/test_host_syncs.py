@@ -21,8 +21,8 @@ TARGETS = {"ngp-occ": (8, None), "ppo-nerf": (15, 2500)}
 
 
 @pytest.mark.parametrize("name", sorted(TARGETS))
-def test_training_step_host_syncs_within_target(tiny_scene, name):
-    r = per_step(name, tiny_scene, short=4, long=20, small=True)
+def test_training_step_host_syncs_within_target(tiny_scene, small_config, name):
+    r = per_step(lambda steps: small_config(name, tiny_scene, steps), short=4, long=20)
     max_syncs, max_ops = TARGETS[name]
     assert r["syncs_per_step"] <= max_syncs, r
     if max_ops is not None:
