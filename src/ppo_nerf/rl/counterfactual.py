@@ -48,7 +48,7 @@ def flip_rewards(alphas: torch.Tensor, rgbs: torch.Tensor, mask: torch.Tensor, b
     background, target (R, 3); S_ratio = (number of sampled bits) / n_bins.
     Returns reward (R,) and flipped_reward (R, K).
     """
-    r, k = alphas.shape
+    r = alphas.shape[0]
     m = mask.to(alphas.dtype)
     a = alphas * m  # (R, K)
     one_minus = 1.0 - a

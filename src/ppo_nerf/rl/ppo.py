@@ -69,11 +69,6 @@ class Rollout:
     old_values: torch.Tensor  # (R,)
 
 
-def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    m = mask.to(x.dtype)
-    return (x * m).sum() / m.sum().clamp_min(1.0)
-
-
 def normalized_advantages(adv: torch.Tensor, m: torch.Tensor, count: torch.Tensor, center: bool) -> torch.Tensor:
     """``adv`` over the standard deviation of its valid entries (``m`` (B, K) 1.0 where valid, ``count``
     their number; and, ``center``, minus their mean); unchanged with fewer than two valid entries.
