@@ -70,11 +70,6 @@ class RaySamples:
         t_mid = 0.5 * (self.t_starts + self.t_ends)
         return points_along(rays.origins[self.ray_indices], rays.directions[self.ray_indices], t_mid)
 
-    def select(self, keep: torch.Tensor) -> "RaySamples":
-        """The subset given by a boolean mask (S,), packing order kept."""
-        extras = {k: v[keep] for k, v in self.extras.items()}
-        return RaySamples(self.ray_indices[keep], self.t_starts[keep], self.t_ends[keep], self.n_rays, extras)
-
 
 def intersect_aabb(origins: torch.Tensor, directions: torch.Tensor, aabb: torch.Tensor,
                    min_near: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
