@@ -33,8 +33,8 @@ def tiny_scene(tmp_path_factory) -> Path:
 
 def shrink_config(name: str, data: Path, steps: int, **overrides):
     """Preset ``name`` shrunk to test size on ``data``: CPU, ``steps`` steps, T=2^14 hash tables, a
-    32^3 occupancy grid, 2^13 samples per step from 128 rays, a log line every 5 steps, PPO
-    rollouts of 256 rays and fp32 MLPs. ``overrides`` set dotted config paths, e.g. ``{"train.min_rays": 8}``
+    32^3 occupancy grid, T=2^12 proposal grids, 2^13 samples per step from 128 rays, a log line
+    every 5 steps, PPO rollouts of 256 rays and fp32 MLPs. ``overrides`` set dotted config paths, e.g. ``{"train.min_rays": 8}``
     (pass them as ``**{"train.min_rays": 8}``)."""
     from ppo_nerf.configs import preset
 
@@ -48,6 +48,7 @@ def shrink_config(name: str, data: Path, steps: int, **overrides):
     cfg.model.sampler.occupancy.resolution = 32
     cfg.model.sampler.ppo.occupancy.resolution = 32
     cfg.model.sampler.ppo.rollout_rays = 256
+    cfg.model.sampler.proposal.log2_hashmap_size = 12
     # fp32 on every machine, so tests alike with and without bf16 units (test_precision trains bf16)
     cfg.model.ngp.precision = "fp32"
     for path, value in overrides.items():
@@ -99,4 +100,16 @@ def tiny_environment_run(tmp_path_factory) -> Path:
     scene = make_environment_scene(tmp_path_factory.mktemp("room"), n_views=16, resolution=32, seed=0)
     run = tmp_path_factory.mktemp("room_run")
     train(shrink_config("ppo-nerf", scene, 40), run, quiet=True)
+    return run
+
+
+@pytest.fixture(scope="session")
+def tiny_proposal_run(tmp_path_factory) -> Path:
+    """An ngp-prop run of 40 steps on the small room scene (unbounded), made once per session."""
+    from ppo_nerf.data.scene_generator import make_environment_scene
+    from ppo_nerf.engine.trainer import train
+
+    scene = make_environment_scene(tmp_path_factory.mktemp("prop_room"), n_views=16, resolution=32, seed=0)
+    run = tmp_path_factory.mktemp("prop_run")
+    train(shrink_config("ngp-prop", scene, 40), run, quiet=True)
     return run

@@ -34,7 +34,7 @@ def _interrupt_at(k: int, signum: int = signal.SIGINT):
     return on_step
 
 
-@pytest.mark.parametrize("name", ["ppo-nerf", "ngp-occ"])
+@pytest.mark.parametrize("name", ["ppo-nerf", "ngp-occ", "ngp-prop"])
 def test_interrupted_and_resumed_equals_uninterrupted(tiny_scene, tmp_path, small_config, name):
     # the grid refreshes and the PPO agent updates before and after the interruption
     overrides = {"model.sampler.occupancy.update_every": 4, "model.sampler.ppo.occupancy.update_every": 4,

@@ -170,6 +170,19 @@ def test_browser_renders_the_unbounded_room_like_pytorch(room_bundle, browser, m
     assert_like_pytorch(f"room {mode}", state, img, *pytorch_frame(room_bundle, mode))
 
 
+@pytest.fixture(scope="module")
+def proposal_bundle(tiny_proposal_run, tmp_path_factory):
+    """The ngp-prop room run's q8 bundle: its occupancy grid distilled from the field at export."""
+    return export_altered(tiny_proposal_run, tmp_path_factory.mktemp("prop_bundle") / "bundle", lambda model: None)
+
+
+def test_browser_renders_a_proposal_runs_distilled_grid_like_pytorch(proposal_bundle, browser):
+    assert "distilled" in read_manifest(proposal_bundle)["sampler"]["occupancy"]
+    with BundleServer(proposal_bundle, port=0) as server:
+        state, img = browser_frame(browser, server.url, proposal_bundle, "occupancy")
+    assert_like_pytorch("proposal room occupancy", state, img, *pytorch_frame(proposal_bundle, "occupancy"))
+
+
 def test_loader_decodes_like_pytorch(bundle, server, browser):
     """loader.js turns the int8 table into the very float16 bits web.bundle gives PyTorch (and the MLPs too)."""
     m = read_manifest(bundle)

@@ -18,6 +18,7 @@ from ppo_nerf.rl.ppo import PPOConfig
 from ppo_nerf.samplers.hierarchical import HierarchicalSamplerConfig
 from ppo_nerf.samplers.occupancy import OccupancyGridConfig
 from ppo_nerf.samplers.ppo import PPOSamplerConfig
+from ppo_nerf.samplers.proposal import ProposalSamplerConfig
 from ppo_nerf.samplers.uniform import UniformSamplerConfig
 from ppo_nerf.sizes import AUTO, Size
 
@@ -27,7 +28,8 @@ class SamplerConfig:
     """Which sampler a model uses, and the settings of each kind (only the chosen one's matter)."""
 
     kind: str = "occupancy"
-    """Which sampler: "uniform", "occupancy", "hierarchical" (original NeRF) or "ppo"."""
+    """Which sampler: "uniform", "occupancy", "hierarchical" (original NeRF), "proposal" (mip-NeRF
+    360's proposal networks) or "ppo"."""
     uniform: UniformSamplerConfig = field(default_factory=UniformSamplerConfig)
     """Settings of the uniform sampler."""
     occupancy: OccupancyGridConfig = field(default_factory=OccupancyGridConfig)
@@ -36,6 +38,8 @@ class SamplerConfig:
     """Settings of the original NeRF's coarse-to-fine sampler."""
     ppo: PPOSamplerConfig = field(default_factory=PPOSamplerConfig)
     """Settings of the PPO sampling agent."""
+    proposal: ProposalSamplerConfig = field(default_factory=ProposalSamplerConfig)
+    """Settings of the proposal-network sampler."""
 
 
 @dataclass
@@ -152,6 +156,12 @@ def _ngp_uniform() -> RunConfig:
     return RunConfig(method="ngp-uniform", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="uniform")))
 
 
+def _ngp_prop() -> RunConfig:
+    """The hash-grid field sampled by proposal networks (mip-NeRF 360, nerfacto), with the distortion
+    loss: a learned sampler for real captures, where the occupancy grid keeps too much space."""
+    return RunConfig(method="ngp-prop", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="proposal")))
+
+
 def _nerf() -> RunConfig:
     # Mildenhall et al.: Adam 5e-4 decaying to 5e-5, 4096 rays of 64 + 128 samples (fewer on a CPU:
     # the batch follows the samples-per-step target like every preset; sizes.py has its "auto"s).
@@ -181,8 +191,8 @@ def _ppo_nerf_paper() -> RunConfig:
     return RunConfig(method="ppo-nerf-paper", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="ppo", ppo=ppo)))
 
 
-PRESETS = {"ngp-occ": _ngp_occ, "ngp-uniform": _ngp_uniform, "nerf": _nerf, "ppo-nerf": _ppo_nerf,
-           "ppo-nerf-paper": _ppo_nerf_paper}
+PRESETS = {"ngp-occ": _ngp_occ, "ngp-uniform": _ngp_uniform, "ngp-prop": _ngp_prop, "nerf": _nerf,
+           "ppo-nerf": _ppo_nerf, "ppo-nerf-paper": _ppo_nerf_paper}
 
 
 def preset(name: str) -> RunConfig:

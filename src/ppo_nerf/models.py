@@ -13,12 +13,14 @@ from typing import Optional
 import torch
 from torch import nn
 
+from ppo_nerf.losses import distortion_loss, interlevel_loss
 from ppo_nerf.rays import RayBundle, RaySamples
 from ppo_nerf.rendering import volume_render
 from ppo_nerf.samplers.base import Sampler
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
 from ppo_nerf.samplers.occupancy import OccupancyGrid
 from ppo_nerf.samplers.ppo_agent import PPOAgent
+from ppo_nerf.samplers.proposal import ProposalSampler
 from ppo_nerf.space import SceneSpace
 
 
@@ -108,6 +110,40 @@ class NGPModel(Model):
             {"params": self.field.grid_parameters(), "lr": lr, "eps": eps, "weight_decay": 0.0, "name": "grid"},
             {"params": self.field.mlp_parameters(), "lr": lr, "eps": eps, "weight_decay": weight_decay_mlp, "name": "mlp"},
         ]
+
+
+class ProposalModel(NGPModel):
+    """Hash-grid field sampled by proposal networks (samplers/proposal.py); the training loss adds
+    mip-NeRF 360's interlevel loss (which trains the proposal networks) and its distortion loss."""
+
+    sampler: ProposalSampler
+
+    def training_forward(self, rays: RayBundle, background: torch.Tensor, progress: float) -> dict:
+        samples, levels = self.sampler.sample_train(rays, self.density_fn, progress)
+        out = shade(self.field, rays, samples, background)
+        out["ray_samples"], out["rollout"], out["proposal_levels"] = samples, None, levels
+        return out
+
+    def training_loss(self, out: dict, target: torch.Tensor) -> torch.Tensor:
+        c, samples = self.sampler.cfg, out["ray_samples"]
+        s = samples.extras["s_edges"]  # (R, n+1)
+        w = final_weights(samples, out["weights"], s.shape[1] - 1)  # (R, n)
+        loss = torch.mean((out["rgb"] - target) ** 2)
+        loss = loss + c.interlevel_weight * sum(interlevel_loss(s, w, ls, lw) for ls, lw in out["proposal_levels"])
+        if c.distortion_weight > 0:
+            loss = loss + c.distortion_weight * distortion_loss(s, w)
+        return loss
+
+    def param_groups(self, lr: float, eps: float, weight_decay_mlp: float) -> list[dict]:
+        return super().param_groups(lr, eps, weight_decay_mlp) + [
+            {"params": list(self.sampler.parameters()), "lr": lr, "eps": eps, "weight_decay": 0.0, "name": "proposal"}]
+
+
+def final_weights(samples: RaySamples, weights: torch.Tensor, n: int) -> torch.Tensor:
+    """Packed weights (S,) of a sampler that gives every ray ``n`` intervals, on the dense (R, n)
+    layout (zero where an empty interval was left out of the packing)."""
+    dense = weights.new_zeros(samples.n_rays, n)
+    return dense.index_put((samples.ray_indices, samples.extras["bin_index"]), weights)
 
 
 class VanillaNeRFModel(Model):

@@ -18,11 +18,12 @@ from ppo_nerf.fields.nerf import NeRFField
 from ppo_nerf.fields.ngp import NGPField, max_resolution_from_scene
 from ppo_nerf.fields.precision import allow_tf32
 from ppo_nerf.files import write_json
-from ppo_nerf.models import Model, NGPModel, VanillaNeRFModel
+from ppo_nerf.models import Model, NGPModel, ProposalModel, VanillaNeRFModel
 from ppo_nerf.samplers.hierarchical import HierarchicalSampler
 from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
 from ppo_nerf.samplers.ppo import PPOSampler
 from ppo_nerf.samplers.ppo_agent import PPOAgent
+from ppo_nerf.samplers.proposal import ProposalSampler
 from ppo_nerf.samplers.uniform import UniformSampler
 from ppo_nerf.sizes import AUTO, Size
 from ppo_nerf.space import SceneSpace
@@ -85,6 +86,8 @@ def build_model(cfg: RunConfig, aabb: torch.Tensor) -> Model:
     if kind == "occupancy":
         grid = OccupancyGrid(m.sampler.occupancy, space)
         return NGPModel(space, field, OccupancyGridSampler(m.sampler.occupancy, grid), grid=grid)
+    if kind == "proposal":
+        return ProposalModel(space, field, ProposalSampler(m.sampler.proposal, space))
     if kind == "ppo":
         c = m.sampler.ppo
         grid = OccupancyGrid(c.occupancy, space) if c.uses_grid else None

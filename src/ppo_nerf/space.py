@@ -129,6 +129,19 @@ def contracted_edges(rays: RayBundle, s: torch.Tensor) -> torch.Tensor:
     return torch.minimum(torch.maximum(t, rays.near[:, None]), rays.far[:, None])
 
 
+def contracted_position(rays: RayBundle, t: torch.Tensor) -> torch.Tensor:
+    """The inverse of ``contracted_edges``: distances (R, K) along unbounded rays -> their positions
+    in the contracted layout's measure, in [0, span]."""
+    h = rays.scale
+    before = (rays.t_in - rays.near) / h
+    s_before = (before / (1.0 + before))[:, None]  # (R, 1)
+    s_inside = ((rays.t_out - rays.t_in) / h)[:, None]
+    back = ((rays.t_in[:, None] - t) / h).clamp_min(0.0)  # how far before the box, in half-sizes
+    ahead = ((t - rays.t_out[:, None]) / h).clamp_min(0.0)
+    inside = ((t - rays.t_in[:, None]) / h).clamp(min=0.0).minimum(s_inside)
+    return torch.where(back > 0, s_before - back / (1.0 + back), s_before + inside + ahead / (1.0 + ahead))
+
+
 def contracted_span(rays: RayBundle) -> torch.Tensor:
     """The length (R,) of each unbounded ray in the contracted layout's measure."""
     before = (rays.t_in - rays.near) / rays.scale

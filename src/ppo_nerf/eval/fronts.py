@@ -10,8 +10,11 @@ only thing that changes, the fronts say which sampler buys more quality per samp
 - rule: the closed-form transmittance rule on the same grid opacities the agent reads
   (samplers/transmittance_rule.py) at several (tau, epsilon);
 - policy: the agent at several thresholds, with and without early termination, gated by the grid
-  (whatever the run trained with), and at a few thresholds without the gate.
-The gate and policy points exist for PPO runs only.
+  (whatever the run trained with), and at a few thresholds without the gate;
+- proposal: the run's proposal networks drawing several numbers of final samples (samples per ray
+  counts the field's evaluations, not the proposal networks' cheaper ones).
+The gate and policy points exist for PPO runs only, the proposal points for proposal runs, whose
+occupancy and rule points read a grid distilled from the field (``distill_grid``, as the web export).
 """
 
 from __future__ import annotations
@@ -33,13 +36,14 @@ from ppo_nerf.files import write_json
 from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run, resolve_device
 from ppo_nerf.samplers.base import Sampler
-from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
+from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridConfig, OccupancyGridSampler, distill_grid
 from ppo_nerf.samplers.ppo import PPOSampler
+from ppo_nerf.samplers.proposal import ProposalSampler
 from ppo_nerf.samplers.transmittance_rule import TransmittanceRuleSampler
 from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
 from ppo_nerf.sizes import AUTO, Size
 
-SAMPLERS = ("uniform", "occupancy", "gate", "rule", "policy")
+SAMPLERS = ("uniform", "occupancy", "gate", "rule", "policy", "proposal")
 """The sampler names of samplers.json, in plotting order."""
 
 
@@ -59,6 +63,8 @@ class SweepConfig:
     """The early-termination threshold of the policy's "with early termination" points."""
     ungated_thresholds: tuple = (0.3, 0.5, 0.7)
     """Policy thresholds also rendered without the gate (the policy alone decides every interval)."""
+    proposal_samples: tuple = (8, 16, 24, 32, 48, 64)
+    """Final samples per ray the proposal networks draw (proposal runs)."""
 
 
 def pareto_front(points: list[dict]) -> list[int]:
@@ -83,15 +89,20 @@ def _with(obj, **cfg_changes):
 def variants(model: NGPModel, sweep: SweepConfig) -> Iterator[tuple[str, dict, Sampler]]:
     """(name, setting, sampler) for every point the run's sampler allows, all over the run's grid (a
     fresh, all-occupied one where the agent read none, as it was never refreshed)."""
-    sampler = model.sampler
+    sampler, grid = model.sampler, model.grid
     if isinstance(sampler, PPOSampler):
         occ_cfg, ppo = sampler.cfg.occupancy, sampler
     elif isinstance(sampler, OccupancyGridSampler):
         occ_cfg, ppo = sampler.cfg, None
+    elif isinstance(sampler, ProposalSampler):
+        occ_cfg, ppo = OccupancyGridConfig(), None
+        grid = distill_grid(model.density_fn, model.space, occ_cfg)
+        for n in sweep.proposal_samples:
+            yield "proposal", {"n_samples": n}, _with(sampler, n_samples=n)
     else:
         raise PPONeRFError(f"samplers compares samplers over a hash-grid run's occupancy grid; this run's sampler "
                            f"is {type(sampler).__name__}")
-    grid = model.grid if model.grid is not None else OccupancyGrid(occ_cfg, model.space).to(model.aabb.device)
+    grid = grid if grid is not None else OccupancyGrid(occ_cfg, model.space).to(model.aabb.device)
     n_bins = occ_cfg.n_bins
     yield "uniform", {"n_bins": n_bins}, UniformSampler(UniformSamplerConfig(n_bins=n_bins))
     for et in sweep.early_terminations:

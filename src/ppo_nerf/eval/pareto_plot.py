@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-COLOURS = {"uniform": "#7f7f7f", "occupancy": "#1f77b4", "gate": "#9467bd", "rule": "#2ca02c", "policy": "#d62728"}
+COLOURS = {"uniform": "#7f7f7f", "occupancy": "#1f77b4", "gate": "#9467bd", "rule": "#2ca02c", "policy": "#d62728",
+           "proposal": "#ff7f0e"}
 
 
 def plot_fronts(report: dict, path: Path) -> Path:

@@ -11,7 +11,7 @@ import torch
 from ppo_nerf.rays import RayBundle, RaySamples
 from ppo_nerf.rendering import DensityFn
 from ppo_nerf.samplers.base import Sampler
-from ppo_nerf.samplers.bins import all_bins, uniform_bins
+from ppo_nerf.samplers.bins import all_bins, invert_cdf, uniform_bins
 
 
 @dataclass
@@ -30,17 +30,11 @@ def sample_pdf(edges: torch.Tensor, weights: torch.Tensor, n: int, deterministic
     edges: (R, K+1) bin edges, weights: (R, K) -> (R, n) sorted distances.
     """
     w = weights + 1e-5  # no zero-probability bins: keeps the inverse well defined
-    cdf = torch.cumsum(w / w.sum(-1, keepdim=True), -1)
-    cdf = torch.cat([torch.zeros_like(cdf[:, :1]), cdf], -1)  # (R, K+1)
     if deterministic:
         u = torch.linspace(0.0, 1.0, n, device=edges.device).expand(edges.shape[0], n).contiguous()
     else:
         u = torch.rand(edges.shape[0], n, device=edges.device)
-    idx = torch.searchsorted(cdf, u, right=True).clamp(1, cdf.shape[-1] - 1)
-    c0, c1 = cdf.gather(-1, idx - 1), cdf.gather(-1, idx)
-    e0, e1 = edges.gather(-1, idx - 1), edges.gather(-1, idx)
-    frac = ((u - c0) / (c1 - c0).clamp_min(1e-10)).clamp(0, 1)
-    return e0 + frac * (e1 - e0)
+    return invert_cdf(edges, w, u)
 
 
 class HierarchicalSampler(Sampler):

@@ -128,6 +128,18 @@ class OccupancyGrid(nn.Module):
         return {"sampler/occupied_fraction": self.binary.float().mean()}
 
 
+@torch.no_grad()
+def distill_grid(density_fn: DensityFn, space: SceneSpace, cfg: Optional[OccupancyGridConfig] = None,
+                 passes: int = 4) -> OccupancyGrid:
+    """An occupancy grid of a trained field that had none (a proposal sampler's): every cell refreshed
+    ``passes`` times at fresh jittered points, so a thin surface anywhere in a cell is caught (the
+    EMA's max over the passes); on the device of ``space``'s box."""
+    grid = OccupancyGrid(cfg or OccupancyGridConfig(), space).to(space.aabb.device)
+    for _ in range(passes):
+        grid.refresh(density_fn, all_cells=True)
+    return grid
+
+
 class OccupancyGridSampler(Sampler):
     """Instant-NGP's sampler: 192 uniform intervals per ray, minus those in empty grid cells, minus
     those behind an opaque surface (early termination). The grid is the model's (``OccupancyGrid``).

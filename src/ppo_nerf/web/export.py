@@ -32,8 +32,9 @@ from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.files import atomic_write_bytes
 from ppo_nerf.models import NGPModel
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler
+from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler, distill_grid
 from ppo_nerf.samplers.ppo import PPOSampler
+from ppo_nerf.samplers.proposal import ProposalSampler
 from ppo_nerf.space import FAR_PLANE
 
 from .quantize import DECODE, SCHEME, level_scales, quantize
@@ -197,6 +198,14 @@ def build_bundle_tensors(model: NGPModel, early_termination: float,
         sampler_section["kind"] = "occupancy"
         sampler_section["modes"] = ["occupancy", "uniform"]
         sampler_section["occupancy"] = _grid_entry(model.grid, w, with_alpha=False)
+    elif isinstance(sampler, ProposalSampler):
+        # The viewer has no proposal networks: the field's own density, distilled into an occupancy
+        # grid, skips the empty space instead (docs/web.md).
+        sampler_section["kind"] = "occupancy"
+        sampler_section["modes"] = ["occupancy", "uniform"]
+        grid = distill_grid(model.density_fn, model.space)
+        sampler_section["occupancy"] = {**_grid_entry(grid, w, with_alpha=False),
+                                        "distilled": "from the field's density at export (trained with proposal networks)"}
     else:
         sampler_section["kind"] = "uniform"
         sampler_section["modes"] = ["uniform"]

@@ -1,0 +1,58 @@
+"""mip-NeRF 360's two regularisers (Barron et al. 2022), on dense (R, K) intervals of each ray:
+
+- the **interlevel** loss (Eq. 13), which trains a proposal network's weights to bound the final
+  weights from above, so that resampling from the proposal never misses a surface the field sees;
+- the **distortion** loss (Eq. 15), which pulls each ray's weights into one compact peak, against
+  floaters and the smear of a surface along the viewing direction.
+
+Both work in a ray's normalised distance ``s`` in [0, 1] (samplers/bins.py: the contracted layout's
+measure on an unbounded scene), given as interval edges (R, K+1) beside weights (R, K). The tests hold
+each to a brute-force double loop over intervals.
+"""
+
+from __future__ import annotations
+
+import torch
+
+EPS = 1e-7
+
+
+def outer_bound(edges: torch.Tensor, proposal_edges: torch.Tensor, proposal_weights: torch.Tensor) -> torch.Tensor:
+    """For each interval of ``edges`` (R, K+1), the summed proposal weight of every proposal interval
+    (``proposal_edges`` (R, M+1), ``proposal_weights`` (R, M)) that overlaps it: (R, K).
+
+    The intervals overlapping [a, b) are those from the one holding a to the one holding b, found
+    by a binary search of each end in the proposal's edges; a prefix sum gives their total."""
+    m = proposal_weights.shape[1]
+    cum = torch.cat([torch.zeros_like(proposal_weights[:, :1]), torch.cumsum(proposal_weights, 1)], 1)  # (R, M+1)
+    lo = (torch.searchsorted(proposal_edges.contiguous(), edges[:, :-1].contiguous(), right=True) - 1).clamp(0, m - 1)
+    hi = (torch.searchsorted(proposal_edges.contiguous(), edges[:, 1:].contiguous(), right=False) - 1).clamp(0, m - 1)
+    hi = torch.maximum(hi, lo)
+    return cum.gather(1, hi + 1) - cum.gather(1, lo)
+
+
+def interlevel_loss(edges: torch.Tensor, weights: torch.Tensor, proposal_edges: torch.Tensor,
+                    proposal_weights: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's L_prop: sum_i max(0, w_i - bound_i)^2 / w_i per ray, averaged over rays.
+
+    edges (R, K+1), weights (R, K): the final samples (their gradient is stopped: only the proposal
+    learns from this); proposal_edges (R, M+1), proposal_weights (R, M). -> () scalar."""
+    w = weights.detach()
+    bound = outer_bound(edges.detach(), proposal_edges.detach(), proposal_weights)
+    return ((w - bound).clamp_min(0.0) ** 2 / (w + EPS)).sum(1).mean()
+
+
+def distortion_loss(edges: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's L_dist per ray, averaged over rays: edges (R, K+1), weights (R, K) -> ().
+
+        sum_{i,j} w_i w_j |m_i - m_j|  +  1/3 sum_i w_i^2 (s_{i+1} - s_i)
+
+    with m the intervals' midpoints. The double sum in O(K): along a sorted ray it is twice
+    sum_i w_i (m_i W_<i - (w m)_<i), with W_<i and (w m)_<i exclusive prefix sums."""
+    mid = 0.5 * (edges[:, 1:] + edges[:, :-1])  # (R, K)
+    wm = weights * mid
+    w_before = torch.cumsum(weights, 1) - weights
+    wm_before = torch.cumsum(wm, 1) - wm
+    pairs = 2.0 * (weights * (mid * w_before - wm_before)).sum(1)
+    own = (weights ** 2 * (edges[:, 1:] - edges[:, :-1])).sum(1) / 3.0
+    return (pairs + own).mean()
