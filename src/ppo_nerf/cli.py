@@ -127,6 +127,9 @@ def _add_train(sub) -> None:
     s.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
                    help="the field's MLPs: auto (default: bf16 on a CPU with AMX-BF16 or AVX512-BF16, else fp32; "
                         "saved resolved in config.json), fp32 or bf16; a resumed run keeps its own")
+    s.add_argument("--appearance-dim", type=int, default=None, metavar="N",
+                   help="a learned N-wide appearance code per training image in the colour MLP, for photos whose "
+                        "exposure or white balance differ (default 0: none); held-out views use the mean code")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
     s.add_argument("--view", action="store_true", help="serve a live web preview that refreshes while training")
     s.add_argument("--view-every", type=_positive_float, default=15.0, help="seconds between live re-exports")

@@ -61,9 +61,21 @@ def build_train_config(args):
     if args.log2_hashmap_size is not None:
         cfg.model.ngp.grid.log2_hashmap_size = args.log2_hashmap_size
     cfg.model.ngp.precision = getattr(args, "precision", None) or "auto"
+    _set_appearance(cfg, getattr(args, "appearance_dim", None))
     if getattr(args, "samples_per_step", None) is not None:
         cfg.train.target_samples_per_step = args.samples_per_step
     return cfg
+
+
+def _set_appearance(cfg, dim) -> None:
+    """``--appearance-dim``: the hash-grid field's per-image codes (fields/ngp.py)."""
+    if dim is None:
+        return
+    if dim < 0:
+        raise PPONeRFError(f"--appearance-dim {dim}: expected 0 (none) or a positive width")
+    if dim > 0 and cfg.model.field_type != "ngp":
+        raise PPONeRFError(f"--appearance-dim: the {cfg.method!r} preset's field has no appearance embedding")
+    cfg.model.ngp.appearance_dim = dim
 
 
 def _explicit(args, name: str):
@@ -87,7 +99,8 @@ def resume_config(args):
     for flag, given, have in (("--downscale", args.downscale, cfg.downscale), ("--seed", args.seed, cfg.seed),
                               ("--log2-hashmap-size", args.log2_hashmap_size, cfg.model.ngp.grid.log2_hashmap_size),
                               ("--samples-per-step", _explicit(args, "samples_per_step"),
-                               cfg.train.target_samples_per_step)):
+                               cfg.train.target_samples_per_step),
+                              ("--appearance-dim", getattr(args, "appearance_dim", None), cfg.model.ngp.appearance_dim)):
         if given is not None and given != have:
             raise PPONeRFError(f"--resume {run}: the run has {flag} {have}; it cannot change on resume")
     if args.overwrite:

@@ -75,7 +75,7 @@ def shade(field: nn.Module, rays: RayBundle, samples: RaySamples, background: to
         return {"rgb": bg.clone(), "opacity": z, "depth": z, "weights": z[:0],
                 "samples_per_ray": torch.zeros(n, dtype=torch.long, device=z.device)}
     x = samples.positions(rays)
-    sigma, rgb = field(x, rays.directions, ray_indices=samples.ray_indices)
+    sigma, rgb = field(x, rays.directions, ray_indices=samples.ray_indices, camera_indices=rays.camera_indices)
     return volume_render(samples, sigma, rgb, background)
 
 
@@ -104,10 +104,14 @@ class NGPModel(Model):
 
     def param_groups(self, lr: float, eps: float, weight_decay_mlp: float) -> list[dict]:
         # The PPO agent brings its own optimiser: its parameters are not in these groups.
-        return [
+        groups = [
             {"params": self.field.grid_parameters(), "lr": lr, "eps": eps, "weight_decay": 0.0, "name": "grid"},
             {"params": self.field.mlp_parameters(), "lr": lr, "eps": eps, "weight_decay": weight_decay_mlp, "name": "mlp"},
         ]
+        appearance = self.field.appearance_parameters()
+        if appearance:  # the codes, undecayed: decay would pull every image to the mean appearance
+            groups.append({"params": appearance, "lr": lr, "eps": eps, "weight_decay": 0.0, "name": "appearance"})
+        return groups
 
 
 class VanillaNeRFModel(Model):

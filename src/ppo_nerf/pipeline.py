@@ -48,7 +48,8 @@ def fit_to_scene(cfg: RunConfig, data: SceneDataset) -> tuple[RunConfig, torch.T
 
     Returns a new config (``cfg`` is not changed): bounded or unbounded (``model.unbounded``, chosen
     from the data where it is None: unbounded where the instant-ngp ``aabb_scale`` is above 1), and
-    the hash grid's N_max from the images and the cameras where ``auto_max_resolution`` asks. The
+    the hash grid's N_max from the images and the cameras where ``auto_max_resolution`` asks, and
+    the appearance embedding's rows (the training images) where ``ngp.appearance_dim`` asks. The
     trainer saves that config, so eval, render and export rebuild the same model without the data.
     The box is the scene box, or an unbounded scene's inner box."""
     cfg = copy.deepcopy(cfg)
@@ -62,6 +63,11 @@ def fit_to_scene(cfg: RunConfig, data: SceneDataset) -> tuple[RunConfig, torch.T
     if m.field_type == "ngp" and m.auto_max_resolution:
         m.ngp.grid.max_resolution = max_resolution_from_scene(box, data.focal, data.camera_distance,
                                                               unbounded=bool(m.unbounded))
+    if m.field_type == "ngp" and m.ngp.appearance_dim > 0:
+        if m.ngp.appearance_images not in (0, len(data)):  # a resumed run's codes are its images'
+            raise TrainingError(f"the run has appearance codes for {m.ngp.appearance_images} training images; "
+                                f"the data has {len(data)}")
+        m.ngp.appearance_images = len(data)
     return cfg, box
 
 

@@ -21,6 +21,9 @@ class RayBundle:
     t_in: Optional[torch.Tensor] = None  # (R,)
     t_out: Optional[torch.Tensor] = None  # (R,)
     scale: Optional[float] = None
+    # The training image of each ray, for the field's appearance embedding (engine/pixels.py sets it);
+    # None for rays of no training image (held-out views, renders), which get the mean code.
+    camera_indices: Optional[torch.Tensor] = None  # (R,) long
 
     def __len__(self) -> int:
         return self.origins.shape[0]
@@ -31,13 +34,15 @@ class RayBundle:
 
     def __getitem__(self, index) -> "RayBundle":
         inner = (self.t_in[index], self.t_out[index]) if self.unbounded else (None, None)
+        cams = None if self.camera_indices is None else self.camera_indices[index]
         return RayBundle(self.origins[index], self.directions[index], self.near[index], self.far[index],
-                         *inner, self.scale)
+                         *inner, self.scale, cams)
 
     def to(self, device) -> "RayBundle":
         inner = (self.t_in.to(device), self.t_out.to(device)) if self.unbounded else (None, None)
+        cams = None if self.camera_indices is None else self.camera_indices.to(device)
         return RayBundle(self.origins.to(device), self.directions.to(device), self.near.to(device),
-                         self.far.to(device), *inner, self.scale)
+                         self.far.to(device), *inner, self.scale, cams)
 
     def midpoints(self, t_starts: torch.Tensor, t_ends: torch.Tensor) -> torch.Tensor:
         """World points at the middle of dense intervals: t_starts, t_ends (R, K) -> (R, K, 3)."""

@@ -50,8 +50,11 @@ class PixelSampler:
 
     def __call__(self, n_rays: int, space: SceneSpace, generator: Optional[torch.Generator] = None
                  ) -> tuple[RayBundle, torch.Tensor]:
-        """``n_rays`` rays of the scene ``space`` and their pixels' straight-alpha RGBA (n_rays, 4)."""
+        """``n_rays`` rays of the scene ``space`` and their pixels' straight-alpha RGBA (n_rays, 4);
+        each ray's ``camera_indices`` is its image's index in the split."""
         idx = torch.randint(0, self.rgba.shape[0], (n_rays,), device=self.device, generator=generator)
         img, px, py = locate(idx, self.starts, self.widths)
         o, d = generate_rays(self.cameras, img, px, py)
-        return space.ray_bundle(o, d), self.rgba[idx]
+        rays = space.ray_bundle(o, d)
+        rays.camera_indices = img  # (n_rays,) long
+        return rays, self.rgba[idx]

@@ -22,6 +22,7 @@ class Validator:
         sampler = PixelSampler(data, torch.device("cpu"))
         cpu_space = SceneSpace(space.aabb.cpu(), space.unbounded)
         rays, rgba = sampler(min(n_pixels, len(sampler)), cpu_space, generator=g)
+        rays.camera_indices = None  # not training images: a held-out view's mean appearance code
         self.rays = rays.to(device)
         self.target = composite(rgba, background).to(device)
         self.background = background.to(device)

@@ -70,9 +70,10 @@ class NeRFField(nn.Module):
         # first steps (measured: stuck at the background on lego within a 300 s CPU budget).
         return torch.nn.functional.softplus(self.sigma_head(h)[:, 0] - 1.0)
 
-    def forward(self, x: torch.Tensor, d: torch.Tensor, ray_indices: Optional[torch.Tensor] = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """As NGPField.forward: with ray_indices, d is one direction per ray."""
+    def forward(self, x: torch.Tensor, d: torch.Tensor, ray_indices: Optional[torch.Tensor] = None,
+                camera_indices: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """As NGPField.forward: with ray_indices, d is one direction per ray. ``camera_indices`` is
+        accepted and unused: this field has no appearance embedding."""
         h = self._trunk(x)
         sigma = self._density(h)
         enc = frequency_encode(d, self.cfg.dir_freqs)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -38,6 +39,10 @@ class NGPFieldConfig:
     mlp_backend: str = "auto"
     """"fused" (one autograd node per MLP, fields/fused_mlp.py), "torch" (nn.Sequential under
     autocast, the reference) or "auto": fused on the CPU, torch elsewhere."""
+    appearance_dim: int = 0
+    """Width of the per-training-image appearance code fed to the colour MLP (NeRF-W); 0: none."""
+    appearance_images: int = 0
+    """Rows of the appearance embedding: the training images, filled in by ``pipeline.fit_to_scene``."""
 
 
 MLP_BACKENDS = ("auto", "fused", "torch")
@@ -46,7 +51,14 @@ MLP_BACKENDS = ("auto", "fused", "torch")
 class NGPField(nn.Module):
     """Instant-NGP's field (Mueller et al. 2022): the multi-resolution hash encoding of a point in
     the scene box, a one-hidden-layer MLP to density (truncated exp) and 15 geometry features, and
-    a two-hidden-layer MLP from those and the view direction's spherical harmonics to colour."""
+    a two-hidden-layer MLP from those and the view direction's spherical harmonics to colour.
+
+    With ``appearance_dim`` > 0, a learned code per training image (NeRF-W's appearance embedding)
+    joins the colour MLP's input, [SH, code, geo], so exposure and white balance that change between
+    photos are explained there and not in the geometry; the density never sees it. Rays of no
+    training image (held-out views, eval, render, the web viewer) get the mean of the training
+    images' codes: one fixed appearance, "the average photo", which the web export folds into the
+    colour MLP's first bias (``color_mlp_folded``)."""
 
     def __init__(self, cfg: NGPFieldConfig, space: SceneSpace):
         super().__init__()
@@ -54,7 +66,8 @@ class NGPField(nn.Module):
         self.space = space  # the model's (models.Model): the box, or all of space contracted
         self.encoding = HashGridEncoding(cfg.grid)
         self.density_mlp = mlp(self.encoding.out_dim, cfg.hidden_dim, 1, 1 + cfg.geo_feat_dim)
-        self.color_mlp = mlp(cfg.sh_degree ** 2 + cfg.geo_feat_dim, cfg.hidden_dim, 2, 3)
+        self.color_mlp = mlp(cfg.sh_degree ** 2 + cfg.appearance_dim + cfg.geo_feat_dim, cfg.hidden_dim, 2, 3)
+        self.appearance = appearance_embedding(cfg)
         self.dtype = compute_dtype(check_precision(cfg.precision))
         if cfg.mlp_backend not in MLP_BACKENDS:
             raise ValueError(f"mlp_backend must be one of {MLP_BACKENDS}, got {cfg.mlp_backend!r}")
@@ -70,6 +83,33 @@ class NGPField(nn.Module):
     def mlp_parameters(self):
         return list(self.density_mlp.parameters()) + list(self.color_mlp.parameters())
 
+    def appearance_parameters(self):
+        return [] if self.appearance is None else list(self.appearance.parameters())
+
+    def _appearance(self, n: int, camera_indices: Optional[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+        """The codes of ``n`` rows (n, appearance_dim): each row's training image, or the mean code."""
+        table = self.appearance.weight  # (images, appearance_dim)
+        if camera_indices is None:
+            return table.mean(0).to(like).expand(n, -1)
+        return table[camera_indices].to(like)
+
+    def color_mlp_folded(self) -> nn.Sequential:
+        """The colour MLP for rays of no training image, on [SH, geo] alone: the mean code's columns
+        of the first layer folded into its bias (b + W_app @ mean). Without an embedding, the MLP itself."""
+        if self.appearance is None:
+            return self.color_mlp
+        folded = copy.deepcopy(self.color_mlp)
+        first = folded[0]
+        sh = self.cfg.sh_degree ** 2
+        code = slice(sh, sh + self.cfg.appearance_dim)  # the input is [SH, code, geo]
+        with torch.no_grad():
+            w = first.weight  # (hidden, sh + appearance_dim + geo_feat_dim)
+            keep = torch.cat([w[:, :code.start], w[:, code.stop:]], 1)  # (hidden, sh + geo_feat_dim)
+            folded[0] = nn.Linear(keep.shape[1], keep.shape[0]).to(w)
+            folded[0].weight.copy_(keep)
+            folded[0].bias.copy_(first.bias + w[:, code] @ self.appearance.weight.mean(0))
+        return folded
+
     def _geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         u = self.space.to_unit(x)  # (N, 3) in [0,1]^3: the box, or all of space contracted
         h = self._mlp(self.density_mlp, self.encoding(u))  # (N, 1 + geo), in the compute dtype
@@ -80,19 +120,38 @@ class NGPField(nn.Module):
         """Density at world points (N, 3) -> (N,)."""
         return self._geometry(x)[0]
 
-    def forward(self, x: torch.Tensor, d: torch.Tensor, ray_indices: Optional[torch.Tensor] = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, d: torch.Tensor, ray_indices: Optional[torch.Tensor] = None,
+                camera_indices: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """x: (N, 3) world points, d: (N, 3) unit directions -> sigma (N,), rgb (N, 3).
 
         With ``ray_indices`` (N,), d holds one direction per ray (R, 3): the SH encoding is then
-        computed once per ray instead of once per sample.
+        computed once per ray instead of once per sample. ``camera_indices`` (long, one per row of
+        d): each row's training image, for the appearance embedding; None: the mean code.
         """
         sigma, geo = self._geometry(x)
-        sh = sh_encode(d, self.cfg.sh_degree)
+        view = sh_encode(d, self.cfg.sh_degree).to(geo.dtype)  # (len(d), sh_degree^2)
+        if self.appearance is not None:  # (len(d), sh_degree^2 + appearance_dim): [SH, code]
+            view = torch.cat([view, self._appearance(len(d), camera_indices, view)], -1)
         if ray_indices is not None:
-            sh = sh[ray_indices]
-        rgb = torch.sigmoid(self._mlp(self.color_mlp, torch.cat([sh.to(geo.dtype), geo], -1)).float())
+            view = view[ray_indices]
+        rgb = torch.sigmoid(self._mlp(self.color_mlp, torch.cat([view, geo], -1)).float())
         return sigma, rgb
+
+
+def appearance_embedding(cfg: NGPFieldConfig) -> Optional[nn.Embedding]:
+    """One code per training image (None where ``appearance_dim`` is 0)."""
+    if cfg.appearance_dim == 0:
+        return None
+    if cfg.appearance_images < 1:
+        raise ValueError(f"appearance_dim {cfg.appearance_dim} needs appearance_images >= 1 (the training "
+                         f"images, set by pipeline.fit_to_scene), got {cfg.appearance_images}")
+    emb = nn.Embedding(cfg.appearance_images, cfg.appearance_dim)
+    # Zeros: every image starts at the same (mean) code, so a fresh field is the plain field plus
+    # zero-input columns; a code moves off zero only where its image's colours disagree with the rest.
+    # (Small random codes would start images apart for no reason, and held-out views would see a
+    # mean that no training image had.)
+    nn.init.zeros_(emb.weight)
+    return emb
 
 
 def max_resolution_from_scene(aabb: torch.Tensor, focal: float, camera_distance: float,

@@ -120,7 +120,7 @@ class PPOAgent(nn.Module):
         alphas = torch.zeros_like(ro.starts)
         rgbs = torch.zeros(ro.starts.shape + (3,), device=alphas.device)
         if len(ray_idx) > 0:
-            sigma, rgb = field(x, rays.directions, ray_indices=ray_idx)
+            sigma, rgb = field(x, rays.directions, ray_indices=ray_idx, camera_indices=rays.camera_indices)
             alphas[ray_idx, bin_idx] = alpha_from_density(sigma, t1 - t0)
             rgbs[ray_idx, bin_idx] = rgb
         return alphas, rgbs

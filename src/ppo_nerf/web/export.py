@@ -154,7 +154,9 @@ def build_bundle_tensors(model: NGPModel, early_termination: float,
     else:
         w.add_f16("field.encoding.params", field.encoding.params)
     density = _linear_layers(field.density_mlp, "field.density_mlp", w)
-    color = _linear_layers(field.color_mlp, "field.color_mlp", w)
+    # the viewer renders held-out views: the mean appearance code folded into the first bias, so the
+    # bundle's colour MLP is the plain [SH, geo] one (the field's own where it has no embedding)
+    color = _linear_layers(field.color_mlp_folded(), "field.color_mlp", w)
     field_section = {
         "type": "ngp",
         "grid": {**{k: v for k, v in asdict(fc.grid).items() if k not in ("backend", "init_scale")},
