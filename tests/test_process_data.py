@@ -16,7 +16,7 @@ from ppo_nerf.capture import poses as P
 from ppo_nerf.capture.frames import extract_frames, laplacian_variance, sharpest_per_window, windows
 from ppo_nerf.cli import main
 from ppo_nerf.data.dataset import load_dataset
-from ppo_nerf.data.images import write_png
+from ppo_nerf.data.images import read_image, write_png
 from ppo_nerf.data.scene_generator import CAMERA_RADIUS, make_environment_scene
 
 try:
@@ -382,3 +382,28 @@ def test_output_that_holds_something_needs_overwrite_and_bad_flags(tmp_path):
     code, _, err = run_cli("process-data", "--images", photos, "--min-registered", 1.5, "--output", tmp_path / "new")
     assert code == 2 and "--min-registered" in one_line_error(err) and not (tmp_path / "new").exists()
     no_leftovers(tmp_path)
+
+
+@needs_pycolmap
+def test_sparse_depth_maps_agree_with_the_true_depth(env_scene, processed):
+    """process-data's depth/NAME.png (COLMAP's points, capture/sparse_depth.py) against make-scene's
+    true depth at the same pixels, once the similarity between the two worlds is taken out."""
+    out, _ = processed
+    meta = json.loads((out / "transforms.json").read_text())
+    truth_meta = json.loads((env_scene / "transforms.json").read_text())
+    truth = {Path(f["file_path"]).name: f for f in truth_meta["frames"]}
+    got = np.array([f["transform_matrix"] for f in meta["frames"]])
+    want = np.stack([np.array(truth[Path(f["file_path"]).name]["transform_matrix"]) for f in meta["frames"]])
+    s, _, _ = P.umeyama(got[:, :3, 3], want[:, :3, 3])
+    ds = load_dataset(out, "all", depth=True)
+    errors, known = [], 0
+    for i, f in enumerate(meta["frames"]):
+        sparse = ds.depths[i].numpy()
+        true = read_image(env_scene / truth[Path(f["file_path"]).name]["depth_file_path"])[..., 0] * 65535.0
+        true = true / truth_meta["depth_scale"]
+        mask = sparse > 0
+        known += int(mask.sum())
+        errors.append(np.abs(s * sparse[mask] / true[mask] - 1.0))
+    errors = np.concatenate(errors)
+    assert known > 50 * len(meta["frames"]), known  # hundreds of points per view of the textured room
+    assert np.median(errors) < 0.01 and np.mean(errors < 0.05) > 0.9, (np.median(errors), np.mean(errors < 0.05))

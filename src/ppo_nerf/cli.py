@@ -105,7 +105,9 @@ def _add_train(sub) -> None:
 
     s = sub.add_parser("train", help="train a preset on a dataset, or continue a run (--resume)")
     s.add_argument("--data", default=None, help="dataset folder (Blender or instant-ngp transforms)")
-    s.add_argument("--preset", default=None, choices=sorted(PRESETS), help="method")
+    s.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                   help="method (default: ngp-occ for a bounded scene, ngp-capture for an unbounded one, such as "
+                        "a process-data capture; the line before training says which)")
     s.add_argument("--resume", default=None, metavar="RUN",
                    help="continue RUN from its last good checkpoint (with --max-steps/--max-time: the run's new total)")
     s.add_argument("--downscale", type=_positive_int, default=None, help="integer image downscale (default 1)")
@@ -130,6 +132,9 @@ def _add_train(sub) -> None:
     s.add_argument("--appearance-dim", type=int, default=None, metavar="N",
                    help="a learned N-wide appearance code per training image in the colour MLP, for photos whose "
                         "exposure or white balance differ (default 0: none); held-out views use the mean code")
+    s.add_argument("--depth-loss", type=float, default=None, metavar="W",
+                   help="weight of the depth loss on pixels of known depth (the sparse depth maps process-data "
+                        "writes from COLMAP's points; default: the preset's, 0.1 for ngp-capture, else 0)")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
     s.add_argument("--view", action="store_true", help="serve a live web preview that refreshes while training")
     s.add_argument("--view-every", type=_positive_float, default=15.0, help="seconds between live re-exports")

@@ -50,8 +50,11 @@ def _set_budget(cfg, args) -> None:
 def build_train_config(args):
     from ppo_nerf.configs import preset
 
-    if args.data is None or args.preset is None:
-        raise PPONeRFError("train needs --data and --preset (or --resume RUN to continue a run)")
+    if args.data is None:
+        raise PPONeRFError("train needs --data (or --resume RUN to continue a run)")
+    if args.preset is None:
+        args.preset, why = default_preset(Path(args.data))
+        print(f"training {args.preset} ({why}; --preset chooses another)", file=sys.stderr)
     cfg = preset(args.preset)
     cfg.data = str(args.data)
     cfg.downscale = args.downscale if args.downscale is not None else 1
@@ -62,9 +65,27 @@ def build_train_config(args):
         cfg.model.ngp.grid.log2_hashmap_size = args.log2_hashmap_size
     cfg.model.ngp.precision = getattr(args, "precision", None) or "auto"
     _set_appearance(cfg, getattr(args, "appearance_dim", None))
+    if getattr(args, "depth_loss", None) is not None:
+        if args.depth_loss < 0:
+            raise PPONeRFError(f"--depth-loss {args.depth_loss:g}: expected 0 (off) or a positive weight")
+        cfg.train.depth_loss = args.depth_loss
     if getattr(args, "samples_per_step", None) is not None:
         cfg.train.target_samples_per_step = args.samples_per_step
     return cfg
+
+
+def default_preset(data: Path) -> tuple[str, str]:
+    """The preset for a dataset when none is given, and why: ngp-capture where the scene is unbounded
+    (an instant-ngp ``aabb_scale`` above 1, as process-data writes), ngp-occ for a bounded one."""
+    from ppo_nerf.data.blender import read_json
+
+    ngp = data / "transforms.json"
+    if ngp.is_file() and not (data / "transforms_train.json").is_file():
+        meta = read_json(ngp)
+        scale = meta.get("aabb_scale", 1) if isinstance(meta, dict) else 1
+        if isinstance(scale, (int, float)) and scale > 1:
+            return "ngp-capture", f"{ngp} has aabb_scale {scale:g}: an unbounded capture"
+    return "ngp-occ", "a bounded scene"
 
 
 def _set_appearance(cfg, dim) -> None:
@@ -100,7 +121,8 @@ def resume_config(args):
                               ("--log2-hashmap-size", args.log2_hashmap_size, cfg.model.ngp.grid.log2_hashmap_size),
                               ("--samples-per-step", _explicit(args, "samples_per_step"),
                                cfg.train.target_samples_per_step),
-                              ("--appearance-dim", getattr(args, "appearance_dim", None), cfg.model.ngp.appearance_dim)):
+                              ("--appearance-dim", getattr(args, "appearance_dim", None), cfg.model.ngp.appearance_dim),
+                              ("--depth-loss", getattr(args, "depth_loss", None), cfg.train.depth_loss)):
         if given is not None and given != have:
             raise PPONeRFError(f"--resume {run}: the run has {flag} {have}; it cannot change on resume")
     if args.overwrite:

@@ -112,6 +112,13 @@ class TrainConfig:
     """Checkpoints at multiples of this step are kept beyond ``keep_checkpoints`` (0: none pinned)."""
     max_nonfinite_steps: int = 20
     """A non-finite loss or gradient skips that step's update; this many in a row stop the run."""
+    depth_loss: float = 0.0
+    """Weight of the depth loss (losses.line_of_sight_loss) on rays through pixels of known depth:
+    the sparse depth maps process-data writes from COLMAP's points (0: off, and no depth is read)."""
+    depth_rays: int = 512
+    """Rays of known depth added to each step's batch when ``depth_loss`` is on."""
+    depth_margin: float = 0.03
+    """Share of the known depth, in front and behind, that the ray's weight may fall within."""
     render_chunk: Size = AUTO
     """Rays per chunk when rendering whole images (speed and memory only, never the image);
     "auto" stays "auto" in config.json and means the rendering process's device: 4096 on a CPU,
@@ -162,6 +169,14 @@ def _ngp_prop() -> RunConfig:
     return RunConfig(method="ngp-prop", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="proposal")))
 
 
+def _ngp_capture() -> RunConfig:
+    """The default for real captures (unbounded scenes): ngp-occ with the depth loss on the sparse
+    depth maps process-data writes from COLMAP's points (docs/captures.md: what it buys on buddha)."""
+    cfg = RunConfig(method="ngp-capture", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="occupancy")))
+    cfg.train.depth_loss = 0.1
+    return cfg
+
+
 def _nerf() -> RunConfig:
     # Mildenhall et al.: Adam 5e-4 decaying to 5e-5, 4096 rays of 64 + 128 samples (fewer on a CPU:
     # the batch follows the samples-per-step target like every preset; sizes.py has its "auto"s).
@@ -191,8 +206,8 @@ def _ppo_nerf_paper() -> RunConfig:
     return RunConfig(method="ppo-nerf-paper", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="ppo", ppo=ppo)))
 
 
-PRESETS = {"ngp-occ": _ngp_occ, "ngp-uniform": _ngp_uniform, "ngp-prop": _ngp_prop, "nerf": _nerf,
-           "ppo-nerf": _ppo_nerf, "ppo-nerf-paper": _ppo_nerf_paper}
+PRESETS = {"ngp-occ": _ngp_occ, "ngp-uniform": _ngp_uniform, "ngp-prop": _ngp_prop, "ngp-capture": _ngp_capture,
+           "nerf": _nerf, "ppo-nerf": _ppo_nerf, "ppo-nerf-paper": _ppo_nerf_paper}
 
 
 def preset(name: str) -> RunConfig:

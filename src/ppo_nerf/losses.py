@@ -3,7 +3,9 @@
 - the **interlevel** loss (Eq. 13), which trains a proposal network's weights to bound the final
   weights from above, so that resampling from the proposal never misses a surface the field sees;
 - the **distortion** loss (Eq. 15), which pulls each ray's weights into one compact peak, against
-  floaters and the smear of a surface along the viewing direction.
+  floaters and the smear of a surface along the viewing direction;
+
+and the depth loss of rays whose surface distance is known (``line_of_sight_loss``, on packed samples).
 
 Both work in a ray's normalised distance ``s`` in [0, 1] (samplers/bins.py: the contracted layout's
 measure on an unbounded scene), given as interval edges (R, K+1) beside weights (R, K). The tests hold
@@ -13,6 +15,8 @@ each to a brute-force double loop over intervals.
 from __future__ import annotations
 
 import torch
+
+from ppo_nerf.rays import RaySamples
 
 EPS = 1e-7
 
@@ -56,3 +60,20 @@ def distortion_loss(edges: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     pairs = 2.0 * (weights * (mid * w_before - wm_before)).sum(1)
     own = (weights ** 2 * (edges[:, 1:] - edges[:, :-1])).sum(1) / 3.0
     return (pairs + own).mean()
+
+
+def line_of_sight_loss(samples: RaySamples, weights: torch.Tensor, depth: torch.Tensor, first: int,
+                       margin: float) -> torch.Tensor:
+    """The depth loss of rays of known depth: the weight each one puts before ``depth * (1 - margin)``
+    or after ``depth * (1 + margin)``, averaged over those rays (0 when all of it sits at the known
+    surface). Packed samples and their weights (S,); the rays of known depth are the batch's rays
+    ``first`` onwards, ``depth`` (R - first,) their distances along the unit ray -> () scalar.
+
+    A point triangulated from several photos is seen from this one: nothing stands in front of it
+    (floaters) and the ray ends there (urban radiance fields' line-of-sight loss, in the weights)."""
+    r = samples.ray_indices
+    known = r >= first
+    d = depth[(r - first).clamp_min(0)]  # (S,) each sample's ray depth (meaningless where not known)
+    off = known & ((samples.t_ends <= d * (1.0 - margin)) | (samples.t_starts >= d * (1.0 + margin)))
+    stray = torch.zeros(samples.n_rays, dtype=weights.dtype, device=weights.device).index_add(0, r, weights * off)
+    return stray[first:].mean()

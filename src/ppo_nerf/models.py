@@ -99,6 +99,7 @@ class NGPModel(Model):
         return out
 
     def training_forward(self, rays: RayBundle, background: torch.Tensor, progress: float) -> dict:
+        self.field.open_levels(progress)
         samples, rollout = self.sampler.sample_train(rays, self.density_fn, progress)
         out = shade(self.field, rays, samples, background)
         out["ray_samples"], out["rollout"] = samples, rollout
@@ -123,6 +124,7 @@ class ProposalModel(NGPModel):
     sampler: ProposalSampler
 
     def training_forward(self, rays: RayBundle, background: torch.Tensor, progress: float) -> dict:
+        self.field.open_levels(progress)
         samples, levels = self.sampler.sample_train(rays, self.density_fn, progress)
         out = shade(self.field, rays, samples, background)
         out["ray_samples"], out["rollout"], out["proposal_levels"] = samples, None, levels

@@ -44,6 +44,14 @@ class RayBundle:
         return RayBundle(self.origins.to(device), self.directions.to(device), self.near.to(device),
                          self.far.to(device), *inner, self.scale, cams)
 
+    def cat(self, other: "RayBundle") -> "RayBundle":
+        """These rays, then ``other``'s (of the same scene: both bounded or both unbounded)."""
+        def both(a, b):
+            return None if a is None or b is None else torch.cat([a, b])
+        return RayBundle(both(self.origins, other.origins), both(self.directions, other.directions),
+                         both(self.near, other.near), both(self.far, other.far), both(self.t_in, other.t_in),
+                         both(self.t_out, other.t_out), self.scale, both(self.camera_indices, other.camera_indices))
+
     def midpoints(self, t_starts: torch.Tensor, t_ends: torch.Tensor) -> torch.Tensor:
         """World points at the middle of dense intervals: t_starts, t_ends (R, K) -> (R, K, 3)."""
         return points_along(self.origins[:, None, :], self.directions[:, None, :], 0.5 * (t_starts + t_ends))

@@ -26,6 +26,8 @@ from typing import Callable
 
 import numpy as np
 
+from ppo_nerf.capture.sparse_depth import MAX_ERROR_PX
+
 from ppo_nerf.errors import PPONeRFError
 
 MATCHERS = ("exhaustive", "sequential")
@@ -71,6 +73,9 @@ class SfMResult:
     verified_pairs: dict[str, int] = field(default_factory=dict)  # image name -> pairs with MIN_INLIERS inliers
     seconds: dict[str, float] = field(default_factory=dict)  # features, matching, mapping
     version: str = ""
+    observations: dict[str, np.ndarray] = field(default_factory=dict)
+    """image name -> (n, 5): pixel x, y of each 3D point seen in it (reprojection error below
+    sparse_depth.MAX_ERROR_PX) and the point's x, y, z in COLMAP's world."""
 
 
 @contextlib.contextmanager
@@ -157,7 +162,14 @@ def _plain(rec, keypoints: dict, verified: dict, seconds: dict, version: str) ->
                      w2c={im.name: np.asarray(im.cam_from_world().matrix(), dtype=np.float64) for im in posed},
                      mean_reprojection_error=float(rec.compute_mean_reprojection_error()),
                      n_points=int(rec.num_points3D()), keypoints=keypoints, verified_pairs=verified,
-                     seconds=seconds, version=version)
+                     seconds=seconds, version=version, observations={im.name: _observations(rec, im) for im in posed})
+
+
+def _observations(rec, image) -> np.ndarray:
+    """The (n, 5) observations of ``SfMResult.observations`` of one image."""
+    rows = [(*p.xy, *rec.points3D[p.point3D_id].xyz) for p in image.points2D
+            if p.has_point3D() and rec.points3D[p.point3D_id].error < MAX_ERROR_PX]
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 5)
 
 
 def _database_counts(pycolmap, db_path: Path) -> tuple[dict[str, int], dict[str, int]]:

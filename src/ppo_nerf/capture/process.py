@@ -17,7 +17,9 @@ The output folder (docs/captures.md):
   has one camera; besides, ``colmap_to_world`` (the 4x4 similarity from COLMAP's world) and
   ``process_data`` (what was registered, the error, the matcher, pycolmap's version);
 - ``images/``: the registered images as 8-bit RGB PNG, each its photo fitted to ``--max-size``;
-- ``colmap/sparse/0/``: COLMAP's model (``cameras.bin``, ``images.bin``, ``points3D.bin``).
+- ``colmap/sparse/0/``: COLMAP's model (``cameras.bin``, ``images.bin``, ``points3D.bin``);
+- ``depth/``: each image's sparse depth map from COLMAP's points (capture/sparse_depth.py), named by
+  its frame's ``depth_file_path``, for the depth loss of the capture preset.
 - ``process_data.json``: the counts, the mean reprojection error, the time of each step, the settings
   and the pycolmap version.
 """
@@ -39,6 +41,7 @@ from ppo_nerf.capture.photos import (PhotoSet, check_photos, copy_name, fit_size
                                      write_feature_inputs)
 from ppo_nerf.data.images import write_png
 from ppo_nerf.capture.poses import CAMERA_RADIUS, Normalization, normalize_poses
+from ppo_nerf.capture.sparse_depth import write_depth_maps
 from ppo_nerf.capture.staging import check_output, staged_folder
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.files import write_json
@@ -196,7 +199,11 @@ def process_data(cfg: ProcessConfig, log: Callable[[str], None] | None = None) -
             _remove(tmp / "colmap" / leftover)
         failed = [sources[n] for n in names if n not in registered]
         intrinsics = [scaled_intrinsics(sfm, inputs[n], copy_sizes[n]) for n in registered]
-        write_json(tmp / "transforms.json", transforms_json(sfm, registered, intrinsics, c2w, norm, failed, cfg))
+        scale = write_depth_maps(tmp, registered, [sfm.observations[inputs[n]] for n in registered],
+                                 [(sfm.cameras[inputs[n]].width, sfm.cameras[inputs[n]].height) for n in registered],
+                                 [copy_sizes[n] for n in registered], c2w[:, :3, 3], norm.matrix())
+        write_json(tmp / "transforms.json",
+                   transforms_json(sfm, registered, intrinsics, c2w, norm, failed, cfg, depth_scale=scale))
         seconds["total"] = time.perf_counter() - t0
         sizes = [copy_sizes[n] for n in registered]
         result = ProcessResult(output=output, n_images=len(names), registered=registered, unregistered=failed,
@@ -282,15 +289,18 @@ def _remove(path: Path) -> None:
 
 
 def transforms_json(sfm: SfMResult, names: list[str], intrinsics: list[dict], c2w: np.ndarray, norm: Normalization,
-                    unregistered: list[str], cfg: ProcessConfig) -> dict:
+                    unregistered: list[str], cfg: ProcessConfig, depth_scale: float | None = None) -> dict:
     """The contents of ``transforms.json`` (module docstring) for the registered ``names``, their
     intrinsics and poses. The intrinsics are also written at the top level where every frame shares them,
-    so that a reader of one camera only still reads the file."""
+    so that a reader of one camera only still reads the file. With ``depth_scale``, each frame names
+    its sparse depth map (capture/sparse_depth.py)."""
     shared = intrinsics[0] if all(i == intrinsics[0] for i in intrinsics) else {}
+    depth = {} if depth_scale is None else {"depth_scale": depth_scale}
     return {
         "camera_model": "OPENCV",
         **shared,
         "aabb_scale": norm.aabb_scale,
+        **depth,
         "colmap_to_world": norm.matrix().tolist(),
         "process_data": {
             "registered": len(names), "images": len(names) + len(unregistered), "unregistered": unregistered,
@@ -299,7 +309,8 @@ def transforms_json(sfm: SfMResult, names: list[str], intrinsics: list[dict], c2
             "guided_matching": cfg.guided_matching, "min_pose_inliers": cfg.min_pose_inliers,
             "mean_camera_distance": CAMERA_RADIUS, "pycolmap": sfm.version,
         },
-        "frames": [{"file_path": f"images/{n}", "transform_matrix": m.tolist(), **intr}
+        "frames": [{"file_path": f"images/{n}", "transform_matrix": m.tolist(), **intr,
+                    **({} if depth_scale is None else {"depth_file_path": f"depth/{Path(n).stem}.png"})}
                    for n, m, intr in zip(names, c2w, intrinsics)],
     }
 

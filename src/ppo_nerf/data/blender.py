@@ -51,6 +51,8 @@ class ParsedSplit:
     distortion: np.ndarray | None  # (N, 4) k1 k2 p1 p2 or None
     aabb: np.ndarray  # (2, 3) float32
     aabb_scale: float = 1.0  # instant-ngp's: the box is this many times the object's (1.5 half-size)
+    depth_paths: list[Path | None] | None = None  # each frame's 16-bit depth map (instant-ngp format), None: none
+    depth_scale: float = 1.0  # a depth map's value / depth_scale = distance along the unit ray
 
 
 def read_json(path: Path) -> dict:

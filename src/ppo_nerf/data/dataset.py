@@ -41,6 +41,9 @@ class SceneDataset:
     path: str  # dataset folder
     split: str
     aabb_scale: float = 1.0  # instant-ngp's aabb_scale (1 for Blender): above 1, the scene is unbounded
+    depths: list[torch.Tensor] | None = None  # per image (n_i, 3): x, y (pixels, centres at +0.5) and the
+    # distance along the unit ray there, of its positions of known depth; read only where asked
+    # (load_dataset's depth) and the frames name depth maps
 
     @property
     def centre(self) -> torch.Tensor:
@@ -119,8 +122,9 @@ def _read_images(parsed: ParsedSplit, split: str, downscale: int, mixed_sizes: b
     return images, sizes
 
 
-def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int = 1) -> SceneDataset:
-    """Loads one split of a Blender or instant-ngp/nerfstudio dataset folder."""
+def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int = 1, depth: bool = False) -> SceneDataset:
+    """Loads one split of a Blender or instant-ngp/nerfstudio dataset folder; with ``depth``, also the
+    frames' depth maps where the instant-ngp file names them (``SceneDataset.depths``)."""
     folder = Path(path)
     if not folder.exists():
         raise DatasetError(f"{folder}: dataset folder not found")
@@ -171,6 +175,7 @@ def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int =
                            f"{float(intr[zero[0], 0]):g} x {float(intr[zero[0], 1]):g} pixels is 0 in float32")
 
     one_size = len({img.shape for img in images}) == 1
+    depths = _read_depths(parsed, images, sizes, downscale) if depth and parsed.depth_paths is not None else None
     return SceneDataset(
         images=torch.from_numpy(np.stack(images)) if one_size else [torch.from_numpy(img) for img in images],
         cameras=cameras,
@@ -179,4 +184,31 @@ def load_dataset(path: str | os.PathLike, split: str = "train", downscale: int =
         path=str(folder),
         split=split,
         aabb_scale=parsed.aabb_scale,
+        depths=depths,
     )
+
+
+def _read_depths(parsed: ParsedSplit, images: list[np.ndarray], sizes: list[tuple[int, int]],
+                 downscale: int) -> list[torch.Tensor]:
+    """Each frame's pixels of known depth as (n, 3) rows: x, y (the image's pixels, downscaled; pixel
+    centres at +0.5) and the distance along the unit ray there. A map k times its image's size (the
+    sparse maps of capture/sparse_depth.py) holds k x k positions per pixel."""
+    out = []
+    for path, img, (w0, h0) in zip(parsed.depth_paths, images, sizes):
+        if path is None:
+            out.append(torch.zeros(0, 3))
+            continue
+        if not path.is_file():
+            raise DatasetError(f"{path}: depth map missing (named by {parsed.json_path.name})")
+        raw = read_image(path)[..., 0]
+        k = raw.shape[1] // w0
+        if k < 1 or raw.shape[1] != k * w0 or raw.shape[0] != k * h0:
+            raise DatasetError(f"{path}: depth map of {raw.shape[1]}x{raw.shape[0]} for an image of {w0}x{h0} "
+                               "(expected the image's size or a whole multiple of it)")
+        rows, cols = np.nonzero(raw > 0)
+        d = raw[rows, cols].astype(np.float64) * 65535.0 / parsed.depth_scale
+        scale = 1.0 / (k * downscale)
+        inside = ((cols + 0.5) * scale < img.shape[1]) & ((rows + 0.5) * scale < img.shape[0])  # floored sizes
+        pts = np.stack([(cols + 0.5) * scale, (rows + 0.5) * scale, d], 1)[inside]
+        out.append(torch.from_numpy(pts.astype(np.float32)))
+    return out

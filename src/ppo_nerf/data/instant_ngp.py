@@ -7,7 +7,9 @@ point is the image centre. Focal lengths and ``w``/``h`` must be positive, field
 (0, pi), every value finite in float32. Where ``w``/``h`` differ from the image's size,
 intrinsics are scaled to the image. Distortion ``k1 k2 p1 p2`` (OpenCV radial-tangential, missing ones 0),
 top level or per frame. ``file_path`` is relative to the JSON's folder, with extension
-(JPEG or PNG). Poses are camera-to-world in the OpenGL convention, like Blender's.
+(JPEG or PNG). A frame's optional ``depth_file_path`` names a 16-bit PNG of distances along each
+pixel's unit ray, ``value / depth_scale`` (top-level ``depth_scale``, default 1000), 0 where unknown:
+make-scene's true depth, process-data's sparse depth from COLMAP's points. Poses are camera-to-world in the OpenGL convention, like Blender's.
 
 Splits (the file has none): ``test`` = every 8th frame in file order (indices 0, 8, 16, ...),
 ``train`` = the others, ``val`` = the same frames as ``test``, ``all`` = every frame.
@@ -37,6 +39,7 @@ _DISTORTION_KEYS = ("k1", "k2", "p1", "p2")
 _POSITIVE = {"positive": True}
 _ANGLE = {"positive": True, "below": math.pi}
 _RANGES = {"fl_x": _POSITIVE, "fl_y": _POSITIVE, "w": _POSITIVE, "h": _POSITIVE, "aabb_scale": _POSITIVE,
+           "depth_scale": _POSITIVE,
            "camera_angle_x": _ANGLE, "camera_angle_y": _ANGLE}
 
 
@@ -84,6 +87,8 @@ def parse_instant_ngp(folder: Path, split: str) -> ParsedSplit:
         any_distortion |= any(x is not None and x != 0.0 for x in d)
         dists.append([0.0 if x is None else x for x in d])
 
+    depth_paths = [folder / fr["depth_file_path"] if isinstance(fr.get("depth_file_path"), str) else None
+                   for fr in frames]
     keep = split_indices(len(frames), split)
     if not keep:
         raise DatasetError(f"{json_path}: split '{split}' has no frames ({len(frames)} frames in the file, "
@@ -98,4 +103,6 @@ def parse_instant_ngp(folder: Path, split: str) -> ParsedSplit:
         distortion=to_float32(dists, "distortion k1 k2 p1 p2", json_path)[keep] if any_distortion else None,
         aabb=to_float32([[-half] * 3, [half] * 3], "the scene box (1.5 * aabb_scale)", json_path),
         aabb_scale=1.0 if aabb_scale is None else float(aabb_scale),
+        depth_paths=pick(depth_paths) if any(p is not None for p in depth_paths) else None,
+        depth_scale=value({}, -1, "depth_scale") or 1000.0,
     )

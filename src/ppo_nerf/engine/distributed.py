@@ -31,6 +31,7 @@ from torch import nn
 
 from ppo_nerf import collectives
 from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.losses import line_of_sight_loss
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import resolve_device
 
@@ -109,9 +110,14 @@ class FieldStep(nn.Module):
         self.params = nn.ParameterList(params)
         object.__setattr__(self, "model", model)  # not a submodule: DDP must not see the sampler's weights
 
-    def forward(self, rays, background, target, progress: float):
+    def forward(self, rays, background, target, progress: float, depth=None):
+        """``depth``: (depth_first, depths (K,), weight, margin) where the batch's last K rays have a
+        known depth (their depth loss joins the loss), else None."""
         out = self.model.training_forward(rays, background, progress)
         loss = self.model.training_loss(out, target)
+        if depth is not None and len(out["weights"]) > 0:
+            first, depths, weight, margin = depth
+            loss = loss + weight * line_of_sight_loss(out["ray_samples"], out["weights"], depths, first, margin)
         if not loss.requires_grad:
             # No sample reached the field on this rank (every ray culled): a zero gradient still has to
             # join the all-reduce that the other ranks wait in.

@@ -44,6 +44,13 @@ class PixelSampler:
         self.widths = data.cameras.widths.to(device)
         self.starts = (torch.cumsum(counts, 0) - counts).to(device)
         self.device = device
+        # The positions of known depth (a sparse map's few, or every pixel of a true one): (D, 3) x, y,
+        # distance, and each one's image; what depth_rays draws from (None where the data has no depth).
+        self.depth, self.depth_image = None, None
+        if data.depths is not None:
+            self.depth = torch.cat(data.depths).to(device)
+            self.depth_image = torch.cat([torch.full((len(d),), i, dtype=torch.long)
+                                          for i, d in enumerate(data.depths)]).to(device)
 
     def __len__(self) -> int:
         return self.rgba.shape[0]
@@ -53,8 +60,27 @@ class PixelSampler:
         """``n_rays`` rays of the scene ``space`` and their pixels' straight-alpha RGBA (n_rays, 4);
         each ray's ``camera_indices`` is its image's index in the split."""
         idx = torch.randint(0, self.rgba.shape[0], (n_rays,), device=self.device, generator=generator)
+        return self._rays(idx, space), self.rgba[idx]
+
+    def _rays(self, idx: torch.Tensor, space: SceneSpace) -> RayBundle:
         img, px, py = locate(idx, self.starts, self.widths)
         o, d = generate_rays(self.cameras, img, px, py)
         rays = space.ray_bundle(o, d)
         rays.camera_indices = img  # (n_rays,) long
-        return rays, self.rgba[idx]
+        return rays
+
+    @property
+    def has_depth(self) -> bool:
+        """The split has pixels of known depth (its frames name depth maps, and they were read)."""
+        return self.depth is not None and len(self.depth) > 0
+
+    def depth_rays(self, n_rays: int, space: SceneSpace) -> tuple[RayBundle, torch.Tensor, torch.Tensor]:
+        """``n_rays`` rays through positions of known depth (each through its own point, not its
+        pixel's centre), the RGBA of the pixel holding it (n_rays, 4) and the depth (n_rays,)."""
+        pick = torch.randint(0, len(self.depth), (n_rays,), device=self.device)
+        img, (x, y, depth) = self.depth_image[pick], self.depth[pick].unbind(1)
+        o, d = generate_rays(self.cameras, img, x - 0.5, y - 0.5)  # generate_rays adds the half pixel
+        rays = space.ray_bundle(o, d)
+        rays.camera_indices = img
+        idx = self.starts[img] + y.long() * self.widths[img] + x.long()
+        return rays, self.rgba[idx], depth

@@ -93,7 +93,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.run_dir, self.world, self.device, self.quiet, self.resume = run_dir, world, device, quiet, resume
         self.say = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr))
-        train_data = load_dataset(cfg.data, "train", cfg.downscale)
+        train_data = load_dataset(cfg.data, "train", cfg.downscale, depth=cfg.train.depth_loss > 0)
         val_data = load_dataset(cfg.data, "val", cfg.downscale)
         cfg, self.box = fit_to_scene(cfg, train_data)
         cfg = training_sizes(cfg, device)  # "auto" batch sizes saved as this device's numbers
@@ -131,6 +131,9 @@ class Trainer:
             save_config(run_dir, cfg)
             write_scene_info(run_dir, train_data)
         self.pixels = PixelSampler(train_data, device)
+        if cfg.train.depth_loss > 0 and not self.pixels.has_depth:
+            self.say(f"note: depth loss {cfg.train.depth_loss:g} asked for, but {cfg.data} has no depth maps "
+                     "(process-data writes them): training without it")
         self.eval_bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
         self.validator = Validator(val_data, model.space, device, self.eval_bg.cpu(),
                                    chunk=render_chunk(cfg, device)) if world.is_main else None
@@ -151,9 +154,14 @@ class Trainer:
         progress = budget_progress(p.step, p.elapsed, tc)
         set_lr(opt, lr_scale(p.step, progress, tc))
         rays, rgba = self.pixels(p.n_rays, model.space)
-        bg = torch.rand(p.n_rays, 3, device=self.device) if tc.random_background else self.eval_bg.expand(p.n_rays, 3)
+        depth = None
+        if tc.depth_loss > 0 and self.pixels.has_depth:  # rays of known depth join the batch at its end
+            d_rays, d_rgba, d = self.pixels.depth_rays(tc.depth_rays, model.space)
+            rays, rgba, depth = rays.cat(d_rays), torch.cat([rgba, d_rgba]), (p.n_rays, d, tc.depth_loss, tc.depth_margin)
+        n = len(rays)
+        bg = torch.rand(n, 3, device=self.device) if tc.random_background else self.eval_bg.expand(n, 3)
         target = composite(rgba, bg)
-        loss, out = self.step_fn(rays, bg, target, progress)  # under DDP the backward all-reduces the gradients
+        loss, out = self.step_fn(rays, bg, target, progress, depth)  # under DDP the backward all-reduces the gradients
         opt.zero_grad(set_to_none=True)
         # A non-finite loss is backpropagated all the same: under DDP every rank must join the
         # all-reduce, and the mean gradient is then non-finite on every rank, which skips alike.
@@ -176,7 +184,7 @@ class Trainer:
             opt.zero_grad(set_to_none=True)
             p.skipped_steps += 1
         loss_value, loss_finite, n_samples, step_rays = distributed.global_step_stats(
-            loss_value, loss_finite, int(n_samples), p.n_rays)
+            loss_value, loss_finite, int(n_samples), n)
         p.rays_seen += step_rays
         # Keep the samples per step (per rank) near the target: this bounds time and memory per step.
         ratio = tc.target_samples_per_step * self.world.world_size / max(n_samples, 1)

@@ -43,6 +43,13 @@ class NGPFieldConfig:
     """Width of the per-training-image appearance code fed to the colour MLP (NeRF-W); 0: none."""
     appearance_images: int = 0
     """Rows of the appearance embedding: the training images, filled in by ``pipeline.fit_to_scene``."""
+    coarse_to_fine: float = 0.0
+    """Share of the training budget over which the hash grid's levels open one after another,
+    coarsest first (0: every level from the start). Few photos from far apart let the fine levels
+    paint each photo on its own floaters; opened late, they only add detail to a shape the coarse
+    levels agreed on."""
+    coarse_to_fine_levels: int = 4
+    """Levels open from the start when ``coarse_to_fine`` is above 0."""
 
 
 MLP_BACKENDS = ("auto", "fused", "torch")
@@ -68,6 +75,10 @@ class NGPField(nn.Module):
         self.density_mlp = mlp(self.encoding.out_dim, cfg.hidden_dim, 1, 1 + cfg.geo_feat_dim)
         self.color_mlp = mlp(cfg.sh_degree ** 2 + cfg.appearance_dim + cfg.geo_feat_dim, cfg.hidden_dim, 2, 3)
         self.appearance = appearance_embedding(cfg)
+        if cfg.coarse_to_fine > 0:  # each level's weight on the encoding's output: a buffer, saved and exported
+            self.register_buffer("level_weights", level_weights(cfg, 0.0))
+        else:
+            self.level_weights = None
         self.dtype = compute_dtype(check_precision(cfg.precision))
         if cfg.mlp_backend not in MLP_BACKENDS:
             raise ValueError(f"mlp_backend must be one of {MLP_BACKENDS}, got {cfg.mlp_backend!r}")
@@ -110,9 +121,26 @@ class NGPField(nn.Module):
             folded[0].bias.copy_(first.bias + w[:, code] @ self.appearance.weight.mean(0))
         return folded
 
+    def encoding_table(self) -> torch.Tensor:
+        """The hash table (n_rows, F) with each level's weight folded in (the encoding is linear in
+        its entries), so a reader without the schedule (the web bundle) encodes as this field does."""
+        table = self.encoding.params.detach()
+        if self.level_weights is None:
+            return table
+        sizes = torch.tensor(self.encoding.layout.sizes, device=table.device)
+        return table * self.level_weights.to(table).repeat_interleave(sizes)[:, None]
+
+    def open_levels(self, progress: float) -> None:
+        """The training loop's schedule: the levels open at ``progress`` (coarse_to_fine)."""
+        if self.level_weights is not None:
+            self.level_weights.copy_(level_weights(self.cfg, progress))
+
     def _geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         u = self.space.to_unit(x)  # (N, 3) in [0,1]^3: the box, or all of space contracted
-        h = self._mlp(self.density_mlp, self.encoding(u))  # (N, 1 + geo), in the compute dtype
+        features = self.encoding(u)  # (N, L*F)
+        if self.level_weights is not None:
+            features = features * self.level_weights.repeat_interleave(self.cfg.grid.n_features_per_level)
+        h = self._mlp(self.density_mlp, features)  # (N, 1 + geo), in the compute dtype
         sigma = trunc_exp(h[:, 0].float() + self.cfg.density_bias)
         return sigma, h[:, 1:]
 
@@ -152,6 +180,16 @@ def appearance_embedding(cfg: NGPFieldConfig) -> Optional[nn.Embedding]:
     # mean that no training image had.)
     nn.init.zeros_(emb.weight)
     return emb
+
+
+def level_weights(cfg: NGPFieldConfig, progress: float) -> torch.Tensor:
+    """Weights (L,) of the hash levels at ``progress`` of the budget: 1 for the first
+    ``coarse_to_fine_levels``, then each next level ramps from 0 to 1 in turn, all open at
+    ``coarse_to_fine``'s share (the ramp of BARF and Neuralangelo)."""
+    n, start = cfg.grid.n_levels, min(cfg.coarse_to_fine_levels, cfg.grid.n_levels)
+    share = min(progress / cfg.coarse_to_fine, 1.0) if cfg.coarse_to_fine > 0 else 1.0
+    opened = start + share * (n - start)
+    return (opened - torch.arange(n, dtype=torch.float32)).clamp(0.0, 1.0)
 
 
 def max_resolution_from_scene(aabb: torch.Tensor, focal: float, camera_distance: float,

@@ -149,11 +149,11 @@ def build_bundle_tensors(model: NGPModel, early_termination: float,
     lay = field.encoding.layout
     w = _Writer()
     if precision == "q8":  # (n_rows, F)
-        table = field.encoding.params.detach().cpu().float().numpy()
+        table = field.encoding_table().cpu().float().numpy()
         w.add_q8("field.encoding.params", table, level_scales(table, lay.offsets, lay.sizes, HASH_BLOCK_ROWS),
                  HASH_BLOCK_ROWS)
     else:
-        w.add_f16("field.encoding.params", field.encoding.params)
+        w.add_f16("field.encoding.params", field.encoding_table())
     density = _linear_layers(field.density_mlp, "field.density_mlp", w)
     # the viewer renders held-out views: the mean appearance code folded into the first bias, so the
     # bundle's colour MLP is the plain [SH, geo] one (the field's own where it has no embedding)
