@@ -95,3 +95,16 @@ def test_training_with_the_depth_loss_saves_it_and_says_so_without_depth(tiny_sc
     # Blender data names no depth maps here: the run trains without the loss and says so
     train(small_config("ngp-capture", tiny_scene, 2), tmp_path / "run2")
     assert "has no depth maps" in capsys.readouterr().err
+
+
+def test_train_without_preset_picks_the_default_for_the_data(tiny_scene, tmp_path, capsys):
+    from ppo_nerf.cli import main
+    from ppo_nerf.commands import default_preset
+    from ppo_nerf.data.scene_generator import make_environment_scene
+
+    room = make_environment_scene(tmp_path / "room", n_views=4, resolution=16, seed=0)
+    assert default_preset(room)[0] == "ngp-capture" and default_preset(tiny_scene)[0] == "ngp-occ"
+    code = main(["train", "--data", str(tiny_scene), "--max-steps", "1", "--device", "cpu",
+                 "--log2-hashmap-size", "12", "--output", str(tmp_path / "run")])
+    assert code == 0 and "training ngp-occ (a bounded scene" in capsys.readouterr().err
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["method"] == "ngp-occ"
