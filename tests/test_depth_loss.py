@@ -63,6 +63,9 @@ def test_depth_map_keeps_the_nearest_point_of_each_pixel():
     assert int((m > 0).sum()) == 3
     assert depth_scale([np.array([1.0, 3.0])]) == 5000.0  # 0.2 mm steps when they fit
     assert depth_scale([np.array([100.0])]) * 100.0 <= 65535
+    from ppo_nerf.capture.sparse_depth import subpixels
+
+    assert subpixels((480, 270)) == 4 and subpixels((1000, 563)) == 2 and subpixels((2736, 1540)) == 1
 
 
 def test_true_depth_maps_load_downscale_and_feed_depth_rays(tmp_path):

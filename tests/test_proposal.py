@@ -194,3 +194,46 @@ def test_samplers_compares_the_proposal_with_the_distilled_grid(tiny_proposal_ru
     points = [p for p in report["points"] if p["sampler"] == "proposal"]
     assert [p["samples_per_ray"] for p in points] == [8.0, 32.0]
     assert {"uniform", "occupancy", "rule", "proposal"} <= set(report["fronts"])
+
+
+def test_proposal_sampler_gathers_at_the_environment_scenes_surfaces(tmp_path):
+    """On the generated environment scene (make-scene --environment) whose true depth is known, the
+    field's weights are taken as an opaque surface at that depth; trained by the interlevel loss
+    against them, the proposal puts its samples near the surfaces, uniform samples do not."""
+    from ppo_nerf.data.dataset import load_dataset
+    from ppo_nerf.data.scene_generator import make_environment_scene
+    from ppo_nerf.engine.pixels import PixelSampler
+
+    torch.manual_seed(0)
+    scene = make_environment_scene(tmp_path / "room", n_views=6, resolution=24, seed=0)
+    data = load_dataset(scene, "all", depth=True)
+    space = SceneSpace(data.inner_aabb, unbounded=True)
+    pixels = PixelSampler(data, torch.device("cpu"))
+    cfg = ProposalSamplerConfig(proposal_samples=(64, 32), n_samples=16, max_resolutions=(64, 128), log2_hashmap_size=14)
+    sampler = ProposalSampler(cfg, space).train()
+    opt = torch.optim.Adam(sampler.parameters(), lr=1e-2, eps=1e-15)
+
+    def surface_weights(rays, s_edges, depth):  # all of a ray's weight in the interval holding its depth
+        t = distances_from_unit(rays, s_edges)
+        return ((t[:, :-1] <= depth[:, None]) & (t[:, 1:] > depth[:, None])).float()
+
+    for _ in range(100):
+        rays, _, depth = pixels.depth_rays(128, space)
+        samples, levels = sampler.sample_train(rays, None, progress=1.0)
+        s = samples.extras["s_edges"]
+        loss = sum(interlevel_loss(s, surface_weights(rays, s, depth), ls, lw) for ls, lw in levels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    sampler.eval()
+    rays, _, depth = pixels.depth_rays(512, space)
+    s_depth = unit_from_distances(rays, depth[:, None])  # (R, 1) where each surface is, in s
+
+    def concentration(s_edges):  # the share of samples within 0.05 of the surface in s
+        m = 0.5 * (s_edges[:, 1:] + s_edges[:, :-1])
+        return float(((m - s_depth).abs() < 0.05).float().mean())
+
+    proposal = concentration(sampler.sample(rays).extras["s_edges"])
+    uniform = concentration(stratified_unit_edges(len(rays), cfg.n_samples, False, rays.origins.device))
+    assert uniform < 0.15, uniform
+    assert proposal > 0.4 and proposal > 3 * uniform, (proposal, uniform)

@@ -27,7 +27,6 @@ from typing import Callable
 import numpy as np
 
 from ppo_nerf.capture.sparse_depth import MAX_ERROR_PX
-
 from ppo_nerf.errors import PPONeRFError
 
 MATCHERS = ("exhaustive", "sequential")

@@ -19,7 +19,7 @@ The output folder (docs/captures.md):
 - ``images/``: the registered images as 8-bit RGB PNG, each its photo fitted to ``--max-size``;
 - ``colmap/sparse/0/``: COLMAP's model (``cameras.bin``, ``images.bin``, ``points3D.bin``);
 - ``depth/``: each image's sparse depth map from COLMAP's points (capture/sparse_depth.py), named by
-  its frame's ``depth_file_path``, for the depth loss of the capture preset.
+  its frame's ``depth_file_path``, for the depth loss of the capture preset;
 - ``process_data.json``: the counts, the mean reprojection error, the time of each step, the settings
   and the pycolmap version.
 """

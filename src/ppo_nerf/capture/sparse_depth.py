@@ -9,9 +9,9 @@ D (DS-NeRF, nerfstudio's depth-nerfacto).
 Format (the one ``make-scene`` writes for its true depth maps): ``depth/NAME.png``, 16-bit grey, the
 distance along the pixel's unit ray ``value / depth_scale`` in world units, 0 where nothing is known;
 ``transforms.json`` names each frame's file in ``depth_file_path`` and the scale in ``depth_scale``.
-A sparse map is ``SUBPIXELS`` times the copy's size in each direction: a point seen at a silhouette
-must keep its ray, and half a pixel of the copy off it a ray can pass beside the object (measured on
-buddha: 18.7 dB against 19.3 with the points' own rays). The loader reads a map of k times its image's
+A sparse map is up to ``SUBPIXELS`` times the copy's size in each direction (``subpixels``): a point
+seen at a silhouette must keep its ray, and half a pixel of a small copy off it a ray can pass beside
+the object (measured on buddha at 480 px: 18.7 dB against 19.3 with the points' own rays). The loader reads a map of k times its image's
 size as k x k positions per pixel (data/dataset.py).
 """
 
@@ -24,7 +24,10 @@ import numpy as np
 from ppo_nerf.data.images import write_png
 
 SUBPIXELS = 4
-"""Depth-map pixels per image pixel along each side (the points' positions to a quarter pixel)."""
+"""Most depth-map pixels per image pixel along each side (the points' positions to a quarter pixel)."""
+
+MAP_SIDE = 2048
+"""Largest long side of a depth map: large copies get fewer subpixels (their pixels are small already)."""
 
 MAX_ERROR_PX = 2.0
 """Points with a larger mean reprojection error are left out (COLMAP's own filter keeps up to 4)."""
@@ -35,6 +38,11 @@ def depth_scale(distances: list[np.ndarray]) -> float:
     coarser ones to fit below 65535."""
     far = max((float(d.max()) for d in distances if len(d)), default=1.0)
     return float(min(5000.0, np.floor(65535.0 / (far * 1.001))))
+
+
+def subpixels(size: tuple[int, int]) -> int:
+    """Depth-map pixels per image pixel for a copy of ``size``: 4 up to 512 px, 1 from 2048 px."""
+    return max(1, min(SUBPIXELS, MAP_SIDE // max(size)))
 
 
 def depth_map(xy: np.ndarray, distance: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -59,10 +67,11 @@ def write_depth_maps(folder: Path, names: list[str], observations: list[np.ndarr
     for obs, (cw, ch), (w, h), c in zip(observations, colmap_sizes, copy_sizes, centres):
         world = obs[:, 2:5] @ colmap_to_world[:3, :3].T + colmap_to_world[:3, 3]  # (n, 3)
         distances.append(np.linalg.norm(world - c, axis=1))
-        pixels.append(obs[:, :2] * np.array([w / cw, h / ch]) * SUBPIXELS)
+        pixels.append(obs[:, :2] * np.array([w / cw, h / ch]) * subpixels((w, h)))
     scale = depth_scale(distances)
     (folder / "depth").mkdir(parents=True, exist_ok=True)
     for name, xy, d, size in zip(names, pixels, distances, copy_sizes):
-        values = np.round(depth_map(xy, d, (size[0] * SUBPIXELS, size[1] * SUBPIXELS)) * scale)
+        k = subpixels(size)
+        values = np.round(depth_map(xy, d, (size[0] * k, size[1] * k)) * scale)
         write_png(folder / "depth" / f"{Path(name).stem}.png", np.clip(values, 0, 65535).astype(np.uint16))
     return scale
