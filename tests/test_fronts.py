@@ -43,7 +43,7 @@ def test_every_sampler_has_points_and_a_front(fronts):
     out, report = fronts
     on_disk = json.loads((out / "samplers.json").read_text())
     assert on_disk["step"] == report["step"] > 0 and on_disk["run"] == report["run"]
-    assert {p["sampler"] for p in on_disk["points"]} == set(SAMPLERS)
+    assert {p["sampler"] for p in on_disk["points"]} == set(SAMPLERS) - {"proposal"}  # a PPO run has no proposal
     for p in on_disk["points"]:
         assert set(p) == {"sampler", "setting", "psnr", "ssim", "samples_per_ray", "render_seconds_per_image"}
         assert p["psnr"] > 5 and 0 < p["ssim"] <= 1 and p["render_seconds_per_image"] > 0

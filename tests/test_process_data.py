@@ -398,12 +398,11 @@ def test_sparse_depth_maps_agree_with_the_true_depth(env_scene, processed):
     ds = load_dataset(out, "all", depth=True)
     errors, known = [], 0
     for i, f in enumerate(meta["frames"]):
-        sparse = ds.depths[i].numpy()
+        x, y, sparse = ds.depths[i].numpy().T  # each point's position (pixels) and distance
         true = read_image(env_scene / truth[Path(f["file_path"]).name]["depth_file_path"])[..., 0] * 65535.0
-        true = true / truth_meta["depth_scale"]
-        mask = sparse > 0
-        known += int(mask.sum())
-        errors.append(np.abs(s * sparse[mask] / true[mask] - 1.0))
+        true = true[y.astype(int), x.astype(int)] / truth_meta["depth_scale"]  # the pixel holding the point
+        known += len(sparse)
+        errors.append(np.abs(s * sparse / true - 1.0))
     errors = np.concatenate(errors)
     assert known > 50 * len(meta["frames"]), known  # hundreds of points per view of the textured room
     assert np.median(errors) < 0.01 and np.mean(errors < 0.05) > 0.9, (np.median(errors), np.mean(errors < 0.05))
