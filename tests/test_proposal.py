@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from ppo_nerf.losses import distortion_loss, interlevel_loss, outer_bound
+from ppo_nerf.rendering import transmittance_dense, weights_from_optical_depth
 from ppo_nerf.samplers.bins import distances_from_unit, invert_cdf, stratified_unit_edges, unit_from_distances
 from ppo_nerf.samplers.proposal import ProposalSampler, ProposalSamplerConfig
 from ppo_nerf.space import SceneSpace
@@ -111,7 +112,7 @@ def _ball_density(x: torch.Tensor) -> torch.Tensor:
 def _weights_of(density_fn, rays, s_edges):
     t = distances_from_unit(rays, s_edges)
     sd = density_fn(rays.midpoints(t[:, :-1], t[:, 1:]).reshape(-1, 3)).view(t.shape[0], -1) * (t[:, 1:] - t[:, :-1])
-    return torch.exp(-(torch.cumsum(sd, 1) - sd)) * (1.0 - torch.exp(-sd))
+    return weights_from_optical_depth(sd)
 
 
 def _ball_rays(space: SceneSpace, n: int, g: torch.Generator):
@@ -237,3 +238,9 @@ def test_proposal_sampler_gathers_at_the_environment_scenes_surfaces(tmp_path):
     uniform = concentration(stratified_unit_edges(len(rays), cfg.n_samples, False, rays.origins.device))
     assert uniform < 0.15, uniform
     assert proposal > 0.4 and proposal > 3 * uniform, (proposal, uniform)
+
+
+def test_weights_from_optical_depth_are_the_dense_composites_weights():
+    sd = torch.rand(5, 9, generator=torch.Generator().manual_seed(6), dtype=torch.float64) * 2
+    alphas = 1.0 - torch.exp(-sd)
+    torch.testing.assert_close(weights_from_optical_depth(sd), transmittance_dense(alphas) * alphas)

@@ -152,6 +152,15 @@ def transmittance_dense(alphas: torch.Tensor) -> torch.Tensor:
     return torch.cumprod(torch.cat([torch.ones_like(alphas[:, :1]), 1.0 - alphas[:, :-1]], 1), 1)
 
 
+def weights_from_optical_depth(sigma_delta: torch.Tensor) -> torch.Tensor:
+    """Weights w_i = T_i * alpha_i of dense (R, K) optical depths sigma * delta, T_i =
+    exp(-sum_{j<i} sigma_j delta_j): a sum, not ``transmittance_dense``'s product, so that its
+    gradient never divides by 1 - alpha (what a learner that needs the gradient uses: the proposal
+    networks)."""
+    transmittance = torch.exp(-(torch.cumsum(sigma_delta, 1) - sigma_delta))
+    return transmittance * alpha_from_optical_depth(sigma_delta)
+
+
 def composite_dense(alphas: torch.Tensor, rgbs: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
     """Colour of dense intervals: alphas (R, K) (zero where an interval is skipped), rgbs (R, K, 3),
     background (3,) or (R, 3) -> (R, 3)."""

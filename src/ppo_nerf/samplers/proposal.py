@@ -29,7 +29,7 @@ from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding
 from ppo_nerf.fields.activations import trunc_exp
 from ppo_nerf.mlp import mlp
 from ppo_nerf.rays import RayBundle, RaySamples
-from ppo_nerf.rendering import DensityFn, alpha_from_optical_depth
+from ppo_nerf.rendering import DensityFn, weights_from_optical_depth
 from ppo_nerf.samplers.base import Sampler
 from ppo_nerf.samplers.bins import all_bins, distances_from_unit, invert_cdf, stratified_unit_edges
 from ppo_nerf.space import SceneSpace
@@ -89,14 +89,11 @@ def anneal_exponent(progress: float, share: float, slope: float) -> float:
     return slope * x / ((slope - 1.0) * x + 1.0)
 
 
-def level_weights(network: ProposalNetwork, rays: RayBundle, s_edges: torch.Tensor) -> torch.Tensor:
+def proposal_weights(network: ProposalNetwork, rays: RayBundle, s_edges: torch.Tensor) -> torch.Tensor:
     """A proposal network's volume-rendering weights on intervals of s (R, K+1) -> (R, K)."""
     t = distances_from_unit(rays, s_edges)  # (R, K+1)
     sigma = network(rays.midpoints(t[:, :-1], t[:, 1:]).reshape(-1, 3)).view(t.shape[0], -1)  # (R, K)
-    sigma_delta = sigma * (t[:, 1:] - t[:, :-1])
-    # T_i = exp(-sum_{j<i} sigma_j delta_j): no cumprod, whose gradient divides by (1 - alpha)
-    transmittance = torch.exp(-(torch.cumsum(sigma_delta, 1) - sigma_delta))
-    return transmittance * alpha_from_optical_depth(sigma_delta)
+    return weights_from_optical_depth(sigma * (t[:, 1:] - t[:, :-1]))
 
 
 def resample(s_edges: torch.Tensor, weights: torch.Tensor, n: int, jitter: bool, padding: float,
@@ -127,7 +124,7 @@ class ProposalSampler(Sampler):
         s = stratified_unit_edges(len(rays), c.proposal_samples[0], jitter, rays.origins.device)
         levels = []
         for i, network in enumerate(self.networks):
-            w = level_weights(network, rays, s)
+            w = proposal_weights(network, rays, s)
             levels.append((s, w))
             n_next = c.proposal_samples[i + 1] if i + 1 < len(c.proposal_samples) else c.n_samples
             s = resample(s, w, n_next, jitter, c.padding, exponent)
