@@ -406,3 +406,27 @@ def test_sparse_depth_maps_agree_with_the_true_depth(env_scene, processed):
     errors = np.concatenate(errors)
     assert known > 50 * len(meta["frames"]), known  # hundreds of points per view of the textured room
     assert np.median(errors) < 0.01 and np.mean(errors < 0.05) > 0.9, (np.median(errors), np.mean(errors < 0.05))
+
+
+def test_large_sets_trade_features_for_time(tmp_path):
+    """Settings left at None follow the photo count (and size): COLMAP's up to LARGE_SET images, fewer
+    features, no guided pass and, for detailed photos, no doubled image above; given ones are kept."""
+    from ppo_nerf.capture.process import LARGE_SET, LARGE_SET_FEATURES, ProcessConfig, resolve_sfm_settings
+
+    cfg = ProcessConfig(output=tmp_path / "out", images=tmp_path)
+    pick = lambda c: (c.max_features, c.first_octave, c.guided_matching)  # noqa: E731
+    assert pick(resolve_sfm_settings(cfg, 13, 2736)) == (8192, -1, True)
+    assert pick(resolve_sfm_settings(cfg, LARGE_SET + 1, 3024)) == (LARGE_SET_FEATURES, 0, False)
+    assert pick(resolve_sfm_settings(cfg, LARGE_SET + 1, 192)) == (LARGE_SET_FEATURES, -1, False)
+    given = ProcessConfig(output=tmp_path / "out", images=tmp_path, max_features=8192, first_octave=-1,
+                          guided_matching=True)
+    assert pick(resolve_sfm_settings(given, 50, 3024)) == (8192, -1, True)
+    video = ProcessConfig(output=tmp_path / "out", video=tmp_path / "v.mp4", matcher="sequential", guided_matching=True)
+    assert resolve_sfm_settings(video, 10, 640).guided_matching is False
+    from ppo_nerf.cli import make_parser
+
+    args = make_parser().parse_args(["process-data", "--images", "x", "--output", "y"])
+    assert (args.max_features, args.first_octave, args.guided_matching) == (None, None, None)
+    args = make_parser().parse_args(["process-data", "--images", "x", "--output", "y", "--no-guided-matching",
+                                     "--first-octave", "0", "--max-features", "4096"])
+    assert (args.max_features, args.first_octave, args.guided_matching) == (4096, 0, False)

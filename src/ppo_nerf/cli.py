@@ -79,11 +79,14 @@ def _add_process_data(sub) -> None:
                    "(the poses come from the photos at --feature-size)")
     s.add_argument("--feature-size", type=_positive_int, default=3200, metavar="PX",
                    help="long side SIFT looks at, at most PX (COLMAP's default 3200)")
-    s.add_argument("--max-features", type=_positive_int, default=8192, metavar="N",
-                   help="SIFT features kept per image (COLMAP's 8192; fewer: faster matching)")
-    s.add_argument("--no-guided-matching", dest="guided_matching", action="store_false",
-                   help="plain exhaustive matching only (faster; guided matching registers more of photos far "
-                        "apart; the sequential matcher is never guided)")
+    s.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
+                   help="SIFT features kept per image (COLMAP's 8192; 2048 above 24 photos; fewer: faster)")
+    s.add_argument("--first-octave", type=int, choices=(-1, 0), default=None,
+                   help="SIFT's first octave: -1 doubles each photo first (COLMAP's; finds the fine features), 0 "
+                        "starts at its own size, about half the time (default: -1, 0 above 24 photos)")
+    s.add_argument("--guided-matching", action=argparse.BooleanOptionalAction, default=None,
+                   help="a second, guided matching pass: registers more of photos far apart, 0.4 s a pair here "
+                        "(default: on up to 24 photos, off above; never with the sequential matcher)")
     s.add_argument("--min-pose-inliers", type=_positive_int, default=50, metavar="N",
                    help="matches an image needs to be placed (COLMAP's 30); a photo seen through fewer is left "
                         "out rather than placed wrong")
@@ -199,7 +202,9 @@ def _add_export(sub) -> None:
     s.add_argument("--format", choices=("neural", "baked"), default="neural",
                    help="neural (default): the hash-grid field and the PPO policy in the shader; baked: the field "
                         "sampled once into a voxel grid, one texel fetch per sample (docs/web.md)")
-    s.add_argument("--bake-resolution", type=_positive_int, default=128, help="voxels per side of a baked bundle")
+    s.add_argument("--bake-resolution", type=_positive_int, default=None,
+                   help="a baked voxel's size: voxels along the scene box's side (256); the grid keeps only the "
+                        "occupied part of that lattice")
     s.add_argument("--device", default="auto", help=DEVICE_HELP + ": where the field runs to bake it (--format "
                    "baked); the neural format only reads and quantizes the weights, on the CPU")
     s.set_defaults(func=cmd_export)

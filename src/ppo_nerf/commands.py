@@ -3,6 +3,8 @@ returning its exit code (cli.py parses the arguments and turns errors into one l
 
 from __future__ import annotations
 
+import dataclasses
+
 import sys
 import time
 from pathlib import Path
@@ -27,7 +29,7 @@ def cmd_make_scene(args) -> int:
 def cmd_process_data(args) -> int:
     from ppo_nerf.capture.process import ProcessConfig, process_data
 
-    flags = ("output", "images", "video", "frames", "max_size", "feature_size", "max_features", "guided_matching", "min_pose_inliers", "camera_per_image",
+    flags = ("output", "images", "video", "frames", "max_size", "feature_size", "max_features", "first_octave", "guided_matching", "min_pose_inliers", "camera_per_image",
              "matcher", "min_registered", "overwrite", "seed", "verbose")
     print(process_data(ProcessConfig(**{k: getattr(args, k) for k in flags}), log=print).summary())
     return 0
@@ -176,7 +178,9 @@ def cmd_export(args) -> int:
         from ppo_nerf.web.bake import BakeConfig
         from ppo_nerf.web.baked_bundle import export_baked_run
 
-        cfg = BakeConfig(resolution=args.bake_resolution, early_termination=args.early_termination)
+        cfg = BakeConfig(early_termination=args.early_termination)
+        if args.bake_resolution is not None:
+            cfg = dataclasses.replace(cfg, resolution=args.bake_resolution)
         print(format_summary(export_baked_run(Path(args.run), Path(args.output), cfg, args.include_source,
                                               device=device)))
         return 0

@@ -92,7 +92,8 @@ def _quiet(pycolmap, verbose: bool):
 def reconstruct(image_dir: Path, names: list[str], work_dir: Path, matcher: str = "exhaustive", seed: int = 0,
                 num_threads: int = -1, verbose: bool = False, log: Callable[[str], None] | None = None,
                 feature_size: int = FEATURE_SIZE, max_features: int = MAX_FEATURES,
-                per_image: bool = False, guided_matching: bool = True, min_pose_inliers: int = 50) -> SfMResult:
+                per_image: bool = False, guided_matching: bool = True, min_pose_inliers: int = 50,
+                first_octave: int = -1) -> SfMResult:
     """Runs features, matching and mapping on ``names`` (paths under ``image_dir``, in this order: the
     order the sequential matcher follows) with ``work_dir/database.db``; the largest model goes to
     ``work_dir/sparse/0`` (COLMAP's binary model files). ``w2c`` is empty where no model could be made."""
@@ -112,8 +113,10 @@ def reconstruct(image_dir: Path, names: list[str], work_dir: Path, matcher: str 
         extraction.num_threads = num_threads
         extraction.max_image_size = feature_size
         extraction.sift.max_num_features = max_features
+        extraction.sift.first_octave = first_octave
         mode = pycolmap.CameraMode.PER_IMAGE if per_image else pycolmap.CameraMode.PER_FOLDER
-        say(f"  SIFT features of {len(names)} images (long side up to {feature_size} px, up to {max_features} each)")
+        say(f"  SIFT features of {len(names)} images (long side up to {feature_size} px, up to {max_features} each"
+            f"{', from the image doubled' if first_octave < 0 else ''})")
         pycolmap.extract_features(db, image_dir, image_names=list(names), camera_mode=mode,
                                   reader_options=reader, extraction_options=extraction)
         seconds["features"] = time.perf_counter() - t

@@ -26,6 +26,8 @@ The output folder (docs/captures.md):
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 import time
 from dataclasses import dataclass, field
@@ -71,15 +73,22 @@ class ProcessConfig:
     feature_size: int = FEATURE_SIZE
     """``--feature-size``: the long side at most this many pixels where SIFT looks for features (COLMAP's
     default, 3200; larger photos are downsampled for the features only, the poses stay theirs)."""
-    max_features: int = MAX_FEATURES
-    """``--max-features``: SIFT features kept per image (COLMAP's default 8192); fewer makes matching
-    faster (its time grows with the square of this) at some risk for photos far apart."""
-    guided_matching: bool = True
-    """Exhaustive matching guided by each pair's two-view geometry (``--no-guided-matching`` turns it
-    off): a second pass finds the matches the first missed along the epipolar lines. On buddha it
-    registers the photos seen from far apart (12 of 13 against 11), at about 33 s more matching for
-    13 photos. Never with ``--matcher sequential``: a video's neighbouring frames overlap enough,
-    and on the blurred frames of tests/test_process_data.py it placed the first frame worse."""
+    max_features: int | None = None
+    """``--max-features``: SIFT features kept per image; fewer makes matching and mapping faster at some
+    risk for photos far apart. None: COLMAP's 8192 for up to ``LARGE_SET`` images, ``LARGE_SET_FEATURES``
+    above (see ``LARGE_SET``)."""
+    first_octave: int | None = None
+    """``--first-octave``: where SIFT's scale pyramid starts: -1 doubles each image first (COLMAP's
+    default; it finds the fine features that photos seen from far apart share), 0 starts at the image's
+    own size, about half the time. None: 0 for more than ``LARGE_SET`` images whose long side SIFT sees
+    (at most ``feature_size``) is ``FULL_SIZE_OCTAVE_FROM`` pixels or more, else -1."""
+    guided_matching: bool | None = None
+    """``--guided-matching`` / ``--no-guided-matching``: exhaustive matching guided by each pair's
+    two-view geometry, a second pass that finds the matches the first missed along the epipolar lines.
+    On buddha it registers the photos seen from far apart (12 of 13 against 11), at about 33 s more
+    matching for 13 photos (0.4 s a pair). None: on for up to ``LARGE_SET`` images, off above. Never
+    with ``--matcher sequential``: a video's neighbouring frames overlap enough, and on the blurred
+    frames of tests/test_process_data.py it placed the first frame worse."""
     min_pose_inliers: int = 50
     """``--min-pose-inliers``: verified 2D-3D matches an image needs before mapping places it (COLMAP's
     default is 30). A photo seen by its neighbours through fewer is left out and named rather than
@@ -104,6 +113,30 @@ class ProcessConfig:
     """``--verbose``: show COLMAP's own log on stderr (otherwise its errors only)."""
 
 
+LARGE_SET = 24
+"""Above this many images, the SfM settings left at None trade features for time: matching every pair
+grows with the square of the count (1,225 pairs for 50 photos against 78 for 13) and mapping with the
+features, while more photos of one scene overlap more, so each needs fewer. Measured on 50 views of the
+generated room at 3024x3024 (docs/captures.md): COLMAP's settings take over 14 minutes on two cores,
+these 3.4 minutes, every view registered within 0.02 degrees."""
+LARGE_SET_FEATURES = 2048
+"""``max_features`` None above ``LARGE_SET`` images."""
+FULL_SIZE_OCTAVE_FROM = 1600
+"""Long side (pixels SIFT sees) from which a large set's photos have fine detail to spare (``first_octave``)."""
+
+
+def resolve_sfm_settings(cfg: ProcessConfig, n_images: int, largest_side: int) -> ProcessConfig:
+    """``cfg`` with ``max_features``, ``first_octave`` and ``guided_matching`` decided where they are None,
+    for ``n_images`` images whose long side is at most ``largest_side`` (see ``LARGE_SET``)."""
+    large = n_images > LARGE_SET
+    detailed = large and min(largest_side, cfg.feature_size) >= FULL_SIZE_OCTAVE_FROM
+    return dataclasses.replace(
+        cfg, max_features=cfg.max_features or (LARGE_SET_FEATURES if large else MAX_FEATURES),
+        first_octave=cfg.first_octave if cfg.first_octave is not None else (0 if detailed else -1),
+        guided_matching=(cfg.guided_matching if cfg.guided_matching is not None else not large)
+        and cfg.matcher == "exhaustive")
+
+
 @dataclass
 class ProcessResult:
     """What a run did: the counts, the fit, the times; :meth:`summary` is the command's closing line."""
@@ -117,6 +150,7 @@ class ProcessResult:
     n_cameras: int
     aabb_scale: int
     seconds: dict[str, float] = field(default_factory=dict)  # images or frames, features, matching, mapping, total
+    features: list[int] = field(default_factory=list)  # SIFT features kept per image (what matching's time follows)
 
     def record(self, cfg: ProcessConfig) -> dict:
         """``process_data.json``: this result, the settings and the versions that made it."""
@@ -126,12 +160,13 @@ class ProcessResult:
 
         return {"source": str(cfg.images if cfg.images is not None else cfg.video), "matcher": cfg.matcher,
                 "frames": cfg.frames, "max_size": cfg.max_size, "feature_size": cfg.feature_size,
-                "max_features": cfg.max_features, "guided_matching": cfg.guided_matching,
-                "min_pose_inliers": cfg.min_pose_inliers, "camera_per_image": cfg.camera_per_image, "seed": cfg.seed,
+                "max_features": cfg.max_features, "first_octave": cfg.first_octave,
+                "guided_matching": cfg.guided_matching, "min_pose_inliers": cfg.min_pose_inliers, "camera_per_image": cfg.camera_per_image, "seed": cfg.seed,
                 "n_images": self.n_images, "registered": len(self.registered), "unregistered": self.unregistered,
                 "mean_reprojection_error_px": self.mean_reprojection_error,
                 "sizes": [list(s) for s in self.sizes], "cameras": self.n_cameras,
-                "aabb_scale": self.aabb_scale, "seconds": self.seconds, "pycolmap": pycolmap.__version__,
+                "aabb_scale": self.aabb_scale, "seconds": self.seconds,
+                "features_per_image": _spread(self.features), "pycolmap": pycolmap.__version__,
                 "machine": {"platform": platform.platform(), "cpus": os.cpu_count()}}
 
     def summary(self) -> str:
@@ -142,6 +177,13 @@ class ProcessResult:
         if self.unregistered:
             line += f"; not registered: {_listed(self.unregistered)}"
         return line
+
+
+def _spread(values: list[int]) -> dict[str, float]:
+    """min, median and max of a list of counts (empty: {})."""
+    if not values:
+        return {}
+    return {"min": min(values), "median": float(np.median(values)), "max": max(values)}
 
 
 def check_config(cfg: ProcessConfig) -> None:
@@ -158,7 +200,7 @@ def check_config(cfg: ProcessConfig) -> None:
         raise PPONeRFError(f"--feature-size must be at least 16 pixels, got {cfg.feature_size}")
     if cfg.min_pose_inliers < 3:
         raise PPONeRFError(f"--min-pose-inliers must be at least 3, got {cfg.min_pose_inliers}")
-    if cfg.max_features < 16:
+    if cfg.max_features is not None and cfg.max_features < 16:
         raise PPONeRFError(f"--max-features must be at least 16, got {cfg.max_features}")
     if cfg.matcher not in MATCHERS:
         raise PPONeRFError(f"--matcher must be one of {', '.join(MATCHERS)}, got {cfg.matcher!r}")
@@ -184,10 +226,10 @@ def process_data(cfg: ProcessConfig, log: Callable[[str], None] | None = None) -
         names = list(inputs)
         if len(names) < 2:
             raise PPONeRFError(f"{source}: {len(names)} image; structure from motion needs at least 2")
+        cfg = resolve_sfm_settings(cfg, len(names), largest_side)
         sfm = reconstruct(tmp / "colmap" / "input", [inputs[n] for n in names], tmp / "colmap", cfg.matcher,
                           cfg.seed, cfg.num_threads, cfg.verbose, log, cfg.feature_size, cfg.max_features,
-                          cfg.camera_per_image, cfg.guided_matching and cfg.matcher == "exhaustive",
-                          cfg.min_pose_inliers)
+                          cfg.camera_per_image, cfg.guided_matching, cfg.min_pose_inliers, cfg.first_octave)
         registered = [n for n in names if inputs[n] in sfm.w2c]
         _check_registered(cfg, source, names, registered, inputs, sources, sfm, largest_side)
         seconds.update(sfm.seconds)
@@ -210,7 +252,8 @@ def process_data(cfg: ProcessConfig, log: Callable[[str], None] | None = None) -
                                mean_reprojection_error=sfm.mean_reprojection_error,
                                sizes=sorted(set(sizes), key=sizes.index),
                                n_cameras=len({id(sfm.cameras[inputs[n]]) for n in registered}),
-                               aabb_scale=norm.aabb_scale, seconds=seconds)
+                               aabb_scale=norm.aabb_scale, seconds=seconds,
+                               features=[sfm.keypoints.get(inputs[n], 0) for n in names])
         # How these poses were made, beside them: the counts, the fit, the times, the settings.
         write_json(tmp / "process_data.json", result.record(cfg))
     return result
@@ -306,7 +349,8 @@ def transforms_json(sfm: SfMResult, names: list[str], intrinsics: list[dict], c2
             "registered": len(names), "images": len(names) + len(unregistered), "unregistered": unregistered,
             "mean_reprojection_error_px": sfm.mean_reprojection_error, "points": sfm.n_points,
             "matcher": cfg.matcher, "feature_size": cfg.feature_size, "max_features": cfg.max_features,
-            "guided_matching": cfg.guided_matching, "min_pose_inliers": cfg.min_pose_inliers,
+            "first_octave": cfg.first_octave, "guided_matching": cfg.guided_matching,
+            "min_pose_inliers": cfg.min_pose_inliers,
             "mean_camera_distance": CAMERA_RADIUS, "pycolmap": sfm.version,
         },
         "frames": [{"file_path": f"images/{n}", "transform_matrix": m.tolist(), **intr,
