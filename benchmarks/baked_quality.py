@@ -2,7 +2,7 @@
 against PyTorch's render of the field (and both against the photos), samples (texel fetches) per pixel,
 counted cost per pixel and the bundle's size, per bake resolution.
 
-    python benchmarks/baked_quality.py --run RUN [--resolutions 128 192] [--max-views 10] --output JSON
+    python benchmarks/baked_quality.py --run RUN [--resolutions 128 192] [--supersample 1 2] [--max-views 10] --output JSON
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import argparse
 import gzip
 import json
 import platform
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -29,10 +30,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from shader_cost import baked_cost  # noqa: E402
 
 
-def measure(run: Path, out_dir: Path, resolution: int, max_views: int) -> dict:
+def measure(run: Path, out_dir: Path, resolution: int, max_views: int, supersample: int) -> dict:
     t = time.perf_counter()
-    bundle = out_dir / f"baked_{resolution}"
-    export_baked_run(run, bundle, BakeConfig(resolution=resolution))
+    bundle = out_dir / f"baked_{resolution}_ss{supersample}"
+    if bundle.exists():
+        shutil.rmtree(bundle)
+    export_baked_run(run, bundle, BakeConfig(resolution=resolution, supersample=supersample))
     bake_s = time.perf_counter() - t
     m, scene = load_baked(bundle)
     cfg, model, _, _ = load_run(run, torch.device("cpu"))
@@ -50,7 +53,8 @@ def measure(run: Path, out_dir: Path, resolution: int, max_views: int) -> dict:
     mean = lambda k: sum(v[k] for v in views) / len(views)  # noqa: E731
     blob = (bundle / "weights.bin").read_bytes()
     files = [p for p in bundle.iterdir() if p.is_file()]
-    return {"resolution": resolution, "bake_seconds": bake_s, "views": views,
+    return {"resolution": resolution, "supersample": supersample, "dims": m["field"]["dims"],
+            "colour_directions": m["field"]["colour"], "bake_seconds": bake_s, "views": views,
             **{k: mean(k) for k in ("baked_vs_field", "field_vs_gt", "baked_vs_gt", "baked_spp", "field_spp")},
             "field_minus_baked_vs_gt_db": mean("field_vs_gt") - mean("baked_vs_gt"),
             "occupied_fraction": m["sampler"]["occupied_fraction"],
@@ -64,12 +68,13 @@ def main() -> None:
     p.add_argument("--run", required=True)
     p.add_argument("--resolutions", type=int, nargs="+", default=[128])
     p.add_argument("--max-views", type=int, default=10)
+    p.add_argument("--supersample", type=int, nargs="+", default=[BakeConfig().supersample])
     p.add_argument("--work", default="/tmp/baked_quality")
     p.add_argument("--output", required=True)
     a = p.parse_args()
-    rows = [measure(Path(a.run), Path(a.work), r, a.max_views) for r in a.resolutions]
+    rows = [measure(Path(a.run), Path(a.work), r, a.max_views, ss) for r in a.resolutions for ss in a.supersample]
     for r in rows:
-        print(f"R={r['resolution']}: baked vs field {r['baked_vs_field']:.2f} dB; vs photos: field {r['field_vs_gt']:.2f}, "
+        print(f"R={r['resolution']} ss={r['supersample']} dims={r['dims']}: baked vs field {r['baked_vs_field']:.2f} dB; vs photos: field {r['field_vs_gt']:.2f}, "
               f"baked {r['baked_vs_gt']:.2f} dB; {r['baked_spp']:.1f} fetches/px (field {r['field_spp']:.1f} samples); "
               f"bundle {r['bundle_gzip_bytes'] / 2**20:.2f} MiB gzipped; bake {r['bake_seconds']:.0f} s")
     Path(a.output).write_text(json.dumps({"command": " ".join(sys.argv), "machine": platform.processor() or platform.machine(),

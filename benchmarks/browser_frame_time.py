@@ -1,6 +1,12 @@
 """The WebGL2 viewer in headless Chromium, one bundle, one browser session, medians:
 
     python benchmarks/browser_frame_time.py --run RUN [--size 400] [--budget 33] [--output JSON] [--gpu]
+    python benchmarks/browser_frame_time.py --run RUN --with-baked [--bake-resolution 256] ...
+
+A baked bundle (``--bundle`` of kind baked) is timed with its own pass, its PyTorch reference the baked
+march. ``--with-baked`` exports both kinds from ``--run`` and times the baked pass in the same rounds as
+the neural samplers, in the same browser and from the same camera, so their ratio is taken in one run;
+the drag runs on both.
 
 - bundle bytes, raw and gzipped (-6, what a compressing static host sends), per file and in all;
 - time to first frame: navigation -> first frame on screen and -> `ready`, for the exact camera (one
@@ -19,6 +25,7 @@ the JSON says which renderer took each number. Writes JSON (--output) and prints
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gzip
 import io
 import json
@@ -36,10 +43,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the Playwright driver: tests/headless.py
 from headless import camera_hash, chromium_path, open_browser, open_viewer  # noqa: E402
-from shader_cost import at_800x800_60fps, field_cost, pixel_cost, policy_cost  # noqa: E402
+from shader_cost import at_800x800_60fps, baked_cost, field_cost, pixel_cost, policy_cost  # noqa: E402
 
 from ppo_nerf.eval.metrics import psnr  # noqa: E402
 from ppo_nerf.eval.render import render_view, single_camera  # noqa: E402
+from ppo_nerf.web.bake import BakeConfig  # noqa: E402
+from ppo_nerf.web.baked_bundle import export_baked_run, load_baked  # noqa: E402
+from ppo_nerf.web.baked_render import render_baked  # noqa: E402
 from ppo_nerf.web.bundle import load_bundle, read_manifest  # noqa: E402
 from ppo_nerf.web.export import export_run  # noqa: E402
 from ppo_nerf.web.server import BundleServer  # noqa: E402
@@ -92,9 +102,12 @@ class Reference:
 
     def __call__(self, mode: str):
         if mode not in self.cache:
-            _, model = load_bundle(self.bundle, mode)
             cam = single_camera(torch.tensor(self.m["camera"]["c2w"]).view(4, 4), self.n, self.n, self.m["camera"]["fov_x"])
-            out = render_view(model, cam, 0, model.space, torch.tensor(self.m["scene"]["background"]))
+            if mode == "baked":
+                out = render_baked(load_baked(self.bundle)[1], cam, 0)
+            else:
+                _, model = load_bundle(self.bundle, mode)
+                out = render_view(model, cam, 0, model.space, torch.tensor(self.m["scene"]["background"]))
             self.cache[mode] = ((out["rgb"].numpy() * 255 + 0.5).astype(np.uint8),
                                 float(out["samples_per_ray"].float().mean()))
         return self.cache[mode]
@@ -117,15 +130,21 @@ def compare(page, ref, mode: str) -> dict:
             "pytorch_samples_per_pixel": spp}
 
 
-def steady(page, m, ref, samplers, args) -> list[dict]:
+def cost_of(m: dict, sampler: str, spp: float) -> dict:
+    return baked_cost(m, spp) if sampler == "baked" else pixel_cost(m, sampler, spp)
+
+
+def steady(targets, args) -> list[dict]:
+    """``targets``: (page, manifest, reference, sampler) each; their frames timed in alternating rounds."""
     # Rounds alternate the samplers so that a drift of the (shared, noisy) machine hits them alike; the slow
     # uniform sampler runs in the first round only. Each sampler's last frame is compared with PyTorch as soon as
     # it is drawn (frame_benchmark.js leaves it on screen).
+    samplers = [t[3] for t in targets]
     frames_ms: dict[str, list] = {s: [] for s in samplers}
     spp: dict[str, float] = {}
     checks: dict[str, dict] = {}
     for rnd in range(args.rounds):
-        for s in samplers:
+        for page, _, ref, s in targets:
             last = args.rounds - 1 if s != "uniform" else 0
             if rnd > last:
                 continue
@@ -136,8 +155,8 @@ def steady(page, m, ref, samplers, args) -> list[dict]:
                 checks[s] = compare(page, ref, s)
             print(f"round {rnd + 1}: {s:10s} median {r['medianMs']:9.1f} ms, {r['samplesPerPixel']:.2f} samples/px", flush=True)
     results = []
-    for s in samplers:
-        cost = pixel_cost(m, s, spp[s])
+    for _, m, _, s in targets:
+        cost = cost_of(m, s, spp[s])
         results.append({"sampler": s, "frames": len(frames_ms[s]), "median_ms": median(frames_ms[s]),
                         "frames_ms": frames_ms[s], "samples_per_pixel": spp[s], **checks[s],
                         "fetches_per_pixel": cost["fetches"], "macs_per_pixel": cost["macs"],
@@ -237,6 +256,8 @@ def main(argv=None) -> int:
                     "(status 1 with --gpu where it is SwiftShader)")
     ap.add_argument("--output", type=Path, default=None, help="JSON to write")
     ap.add_argument("--policy-weights", default="auto", choices=["auto", "uniform", "texture"])
+    ap.add_argument("--with-baked", action="store_true", help="with --run: the baked bundle too, in the same rounds")
+    ap.add_argument("--bake-resolution", type=int, default=None, help="--with-baked: its resolution (the default's)")
     args = ap.parse_args(argv)
     skip = set(filter(None, args.skip.split(",")))
     if args.probe:
@@ -246,30 +267,52 @@ def main(argv=None) -> int:
     if not (args.run or args.bundle):
         ap.error("one of --run or --bundle is needed")
 
-    tmp = None
+    if args.with_baked and not args.run:
+        ap.error("--with-baked needs --run")
+
+    tmp, baked = None, None
     if args.run:
         tmp = tempfile.TemporaryDirectory()
         bundle = Path(tmp.name) / "bundle"
         export_run(args.run, bundle)
+        if args.with_baked:
+            baked = Path(tmp.name) / "baked"
+            bake = BakeConfig() if args.bake_resolution is None else BakeConfig(resolution=args.bake_resolution)
+            export_baked_run(args.run, baked, bake)
     else:
         bundle = args.bundle
     m = read_manifest(bundle)
+    neural = m.get("kind", "neural") != "baked"
     c2w, fov, n = m["camera"]["c2w"], m["camera"]["fov_x"], args.size
-    samplers = [s for s in args.samplers.split(",") if s in m["sampler"]["modes"]]
+    samplers = [s for s in args.samplers.split(",") if s in m["sampler"]["modes"]] if neural else ["baked"]
     variants = [tuple(int(x) for x in v.split(":")) for v in args.blocks.split(",") if v]
     ref = Reference(bundle, m, n)
     report = {
         "command": " ".join([Path(sys.argv[0]).as_posix()] + list(argv if argv is not None else sys.argv[1:])),
-        "bundle": {"source": m["source"], "log2_hashmap_size": m["field"]["grid"]["log2_hashmap_size"],
-                   "bytes": bundle_bytes(bundle)},
+        "bundle": {"source": m["source"], "kind": m.get("kind", "neural"), "bytes": bundle_bytes(bundle),
+                   **({"log2_hashmap_size": m["field"]["grid"]["log2_hashmap_size"]} if neural else
+                      {"dims": m["field"]["dims"]})},
         "size": [n, n], "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         "browser": chromium_version(chromium_path()), "gpu_flag": args.gpu,
-        "field_cost": field_cost(m), "policy_cost": policy_cost(m) if m["sampler"].get("ppo") else None,
+        "field_cost": field_cost(m) if neural else None,
+        "policy_cost": policy_cost(m) if m["sampler"].get("ppo") else None,
     }
-    with BundleServer(bundle, port=0) as srv, open_browser(gpu=args.gpu) as browser:
+    with BundleServer(bundle, port=0) as srv, open_browser(gpu=args.gpu) as browser, \
+            (BundleServer(baked, port=0) if baked else contextlib.nullcontext()) as baked_srv:
         page = open_viewer(browser, srv.url + "index.html" + camera_hash(c2w, n, n, fov, samplers[0], policy=args.policy_weights))
+        baked_page = None
         try:
             page.wait_ready(7200)
+            targets = [(page, m, ref, s) for s in samplers]
+            if baked:
+                mb = read_manifest(baked)
+                baked_page = open_viewer(browser, baked_srv.url + "index.html" + camera_hash(c2w, n, n, fov, "baked"))
+                baked_page.wait_ready(7200)
+                sb = baked_page.page.evaluate(STATE)
+                report["baked_bundle"] = {"bytes": bundle_bytes(baked), "dims": mb["field"]["dims"],
+                                          "resolution": mb["field"]["resolution"],
+                                          "exact_first_frame_ms": sb["firstFrameMs"], "exact_ready_ms": sb["readyMs"]}
+                targets.append((baked_page, mb, Reference(baked, mb, n), "baked"))
             st = page.page.evaluate(STATE)
             if args.gpu and is_software(st["gpu"]):
                 raise SystemExit(f"--gpu: Chromium renders with {st['gpu']}, not a GPU; no numbers written "
@@ -278,14 +321,18 @@ def main(argv=None) -> int:
                            "exact_first_frame_ms": st["firstFrameMs"], "exact_ready_ms": st["readyMs"]})
             print(f"{st['gpu']}: first frame {st['firstFrameMs']:.0f} ms after navigation", flush=True)
             if "steady" not in skip:
-                report["results"] = steady(page, m, ref, samplers, args)
+                report["results"] = steady(targets, args)
             if "blocks" not in skip and variants and "ppo" in samplers:
                 report["policy_blocks"] = blocks(page, ref, variants, args)
         finally:
             page.page.close()
+            if baked_page is not None:
+                baked_page.page.close()
         if "drag" not in skip:
             scales = [float(x) for x in args.min_scales.split(",") if x] or [None]
             report["interactive"] = [interactive(browser, srv, n, args, ms) for ms in scales]
+            if baked:
+                report["baked_interactive"] = [interactive(browser, baked_srv, n, args, ms) for ms in scales]
     print_tables(report)
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)
@@ -300,7 +347,7 @@ def print_tables(r: dict) -> None:
     n = r["size"][0]
     b = r["bundle"]["bytes"]
     print(f"\n{n}x{n}, {r['webgl_renderer']}, {r['browser']}\n")
-    print(f"bundle: {b['raw'] / 2**20:.2f} MiB raw, {b['gzip'] / 2**20:.2f} MiB gzipped (weights.bin "
+    print(f"bundle ({r['bundle']['kind']}): {b['raw'] / 2**20:.2f} MiB raw, {b['gzip'] / 2**20:.2f} MiB gzipped (weights.bin "
           f"{b['files']['weights.bin']['raw'] / 2**20:.2f} / {b['files']['weights.bin']['gzip'] / 2**20:.2f} MiB)")
     print(f"first frame: exact camera {r['exact_first_frame_ms']:.0f} ms (ready {r['exact_ready_ms']:.0f} ms)")
     if "results" in r:
@@ -316,7 +363,11 @@ def print_tables(r: dict) -> None:
         for x in r["policy_blocks"]:
             print(f"| {x['block']}x{x['block']} | {x['dilate']} | {x['median_ms']:.1f} | {x['over_per_pixel']:.2f} | "
                   f"{x['samples_per_pixel']:.2f} | {x['psnr_vs_pytorch']:.1f} dB |")
-    for x in r.get("interactive", []):
+    if "baked_bundle" in r:
+        bb = r["baked_bundle"]
+        print(f"baked bundle {bb['dims']}: {bb['bytes']['gzip'] / 2**20:.2f} MiB gzipped, first frame "
+              f"{bb['exact_first_frame_ms']:.0f} ms (ready {bb['exact_ready_ms']:.0f} ms)")
+    for x in r.get("interactive", []) + r.get("baked_interactive", []):
         print(f"\ndrag, min scale {x['min_scale']}: {x['frames']} frames, median {x['median_ms']} ms ({x['clock']}), "
               f"p90 {x['p90_ms']}, wall {x['median_wall_ms']}, scale {x['median_scale']}, interval {x['median_interval_ms']} ms, within 1.5x budget: "
               f"{x['within_1_5x_budget']}; free view first frame {x['free_view_first_frame_ms']:.0f} ms, "

@@ -10,8 +10,8 @@ from ppo_nerf.cli import main
 from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import render_view, single_camera
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.web.bake import BakeConfig, chebyshev_distance, fibonacci_directions, voxel_size
-from ppo_nerf.web.baked_bundle import export_baked_run, load_baked
+from ppo_nerf.web.bake import BakeConfig, chebyshev_distance, view_directions, voxel_size
+from ppo_nerf.web.baked_bundle import BakedScene, export_baked_run, load_baked
 from ppo_nerf.web.baked_render import march, render_baked
 from ppo_nerf.web.bundle import BundleError, check_bundle, load_bundle, read_manifest
 
@@ -29,33 +29,73 @@ def baked(tiny_ppo_run, tmp_path_factory):
 def test_manifest_and_sizes(baked):
     m = check_bundle(baked)
     assert m["kind"] == "baked" and m["sampler"]["modes"] == ["baked"] and m["field"]["resolution"] == RES
-    t = m["tensors"]
-    assert t["baked.voxels"]["shape"] == [RES, RES, RES, 4] and t["baked.voxels"]["dtype"] == "uint8"
-    assert t["baked.voxels"]["nbytes"] == RES ** 3 * 4 and t["baked.alpha"]["shape"] == [256]
+    t, dims = m["tensors"], m["field"]["dims"]
+    assert all(1 <= n <= RES for n in dims) and all(a + n <= RES for a, n in zip(m["field"]["first"], dims))
+    assert t["baked.voxels"]["shape"] == [*dims, 4] and t["baked.voxels"]["dtype"] == "uint8"
+    assert t["baked.voxels"]["nbytes"] == dims[0] * dims[1] * dims[2] * 4 and t["baked.alpha"]["shape"] == [256]
     assert (baked / "baked.js").is_file()
     assert "run" not in m["source"] and m["source"]["step"] > 0
 
 
+def test_the_grid_is_the_occupied_box(baked, tiny_ppo_run):
+    """Each of the box's six faces has an occupied voxel, and the box sits on the scene box's lattice."""
+    m, scene = load_baked(baked)
+    occ = torch.nonzero(scene.voxels.view(*m["field"]["dims"], 4)[..., 3] > 0)
+    assert torch.equal(occ.amin(0), torch.zeros(3, dtype=torch.int64))
+    assert torch.equal(occ.amax(0) + 1, torch.tensor(m["field"]["dims"]))
+    lo, hi = torch.tensor(m["scene"]["aabb"], dtype=torch.float64)
+    first = torch.tensor(m["field"]["first"], dtype=torch.float64)
+    want = lo + first * (hi - lo) / RES
+    assert torch.allclose(torch.tensor(m["field"]["box"][0], dtype=torch.float64), want, atol=1e-9)
+
+
+def test_the_occupied_box_renders_what_the_whole_lattice_renders(baked):
+    """The same voxels placed back on the scene box's whole RES^3 lattice render the same image (only the
+    march's first sample moves with the box it starts in)."""
+    m, scene = load_baked(baked)
+    (a, b, c), (nx, ny, nz) = m["field"]["first"], m["field"]["dims"]
+    whole = torch.zeros(RES, RES, RES, 4, dtype=torch.uint8)
+    whole[a:a + nx, b:b + ny, c:c + nz] = scene.voxels.view(nx, ny, nz, 4).to(torch.uint8)
+    occupied = whole[..., 3] > 0
+    whole[..., 0] = torch.where(occupied, whole[..., 0], chebyshev_distance(occupied))
+    field = {**m["field"], "dims": [RES] * 3, "box": m["scene"]["aabb"], "voxels": "v", "alpha": "a"}
+    sampler = {**m["sampler"], "max_steps": 4 * RES}
+    full = BakedScene({**m, "field": field, "sampler": sampler},
+                      {"v": whole.numpy(), "a": scene.alpha.numpy()})
+    cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 32, 32, m["camera"]["fov_x"])
+    value = float(psnr(render_baked(scene, cam, 0)["rgb"], render_baked(full, cam, 0)["rgb"]))
+    print(f"occupied box vs whole lattice {value:.2f} dB")
+    assert value >= 35.0
+
+
 def test_quantization_error_is_bounded(baked, tiny_ppo_run):
-    """Every occupied voxel's colour and opacity are the field's, to half a step of 8 bits."""
+    """Every occupied voxel's colour and opacity are the field's, to half a step of 8 bits: the colour the
+    mean over the training cameras' directions, weighted by their cosine with the density gradient."""
     m, scene = load_baked(baked)
     _, model, _, _ = load_run(tiny_ppo_run, torch.device("cpu"))
-    v = scene.voxels.view(RES, RES, RES, 4)
-    occ = torch.nonzero(v[..., 3] > 0)[:200]
-    assert len(occ) > 0
-    centre = model.space.from_unit((occ.float() + 0.5) / RES)
-    dirs = fibonacci_directions(m["field"]["directions"])
+    v = scene.voxels.view(*m["field"]["dims"], 4)
+    local = torch.nonzero(v[..., 3] > 0)[:200]
+    assert len(local) > 0
+    occ = local + torch.tensor(m["field"]["first"])
+    centre = model.space.from_unit((occ.float() + 0.5) / RES).requires_grad_(True)
+    (grad,) = torch.autograd.grad(model.field.density(centre).sum(), centre)
+    centre = centre.detach()
+    cameras = torch.tensor(json.loads((tiny_ppo_run / "scene.json").read_text())["camera_centres"])
+    dirs = view_directions(centre, cameras, m["field"]["directions"])
+    assert dirs.shape[1] == min(m["field"]["directions"], len(cameras))
+    w = (dirs * torch.nn.functional.normalize(grad, dim=-1)[:, None]).sum(-1).clamp_min(0) + 1e-4
     with torch.no_grad():
-        rgb = torch.stack([model.field(centre, dirs[j].expand(len(centre), 3))[1] for j in range(len(dirs))]).mean(0)
-    got = v[occ[:, 0], occ[:, 1], occ[:, 2], :3].float() / 255
+        rgb = torch.stack([model.field(centre, dirs[:, j])[1] for j in range(dirs.shape[1])], 1)
+    rgb = (w[..., None] * rgb).sum(1) / w.sum(1, keepdim=True)
+    got = v[local[:, 0], local[:, 1], local[:, 2], :3].float() / 255
     assert (got - rgb).abs().max() <= 0.5 / 255 + 1e-4
     h = voxel_size(model, RES)
-    s = 1.0 / RES / 2
-    sub = torch.stack(torch.meshgrid(*[torch.tensor([0.5, 1.5]) * s] * 3, indexing="ij"), -1).view(-1, 3)
+    n = m["field"]["supersample"]
+    sub = torch.stack(torch.meshgrid(*[(torch.arange(n) + 0.5) / n / RES] * 3, indexing="ij"), -1).view(-1, 3)
     u = (occ.float()[:, None, :] / RES + sub).reshape(-1, 3)
     with torch.no_grad():
         sigma = model.field.density(model.space.from_unit(u)).view(len(occ), -1).mean(1)
-    a = v[occ[:, 0], occ[:, 1], occ[:, 2], 3].float() / 255
+    a = v[local[:, 0], local[:, 1], local[:, 2], 3].float() / 255
     assert (a - (1 - torch.exp(-sigma * h))).abs().max() <= 0.5 / 255 + 1e-4
 
 
@@ -116,7 +156,7 @@ def test_truncated_and_corrupt_baked_bundles_are_one_line_errors(baked, tmp_path
     with pytest.raises(BundleError, match="SHA-256"):
         load_baked(b)
     m = json.loads((b / "manifest.json").read_text())
-    m["field"]["resolution"] = RES * 2
+    m["field"]["dims"] = [2 * n for n in m["field"]["dims"]]
     (b / "weights.bin").write_bytes(data)
     (b / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(BundleError, match="manifest.json: inconsistent"):
@@ -134,3 +174,22 @@ def test_cli_export_baked(tiny_ppo_run, tmp_path, capsys):
                  "--bake-resolution", "16"]) == 0
     assert "(u8)" in capsys.readouterr().out
     assert read_manifest(tmp_path / "b")["field"]["resolution"] == 16
+
+
+def test_view_run_format_baked_exports_once(tiny_ppo_run, tmp_path):
+    """``view --run RUN --format baked`` serves RUN/baked-bundle, exported once and again when stale; the
+    neural RUN/bundle is a folder of its own."""
+    from ppo_nerf.web.live import bundle_for_run
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_ppo_run, run)
+    b = bundle_for_run(run, quiet=True, kind="baked", bake=BakeConfig(resolution=16))
+    assert b == run / "baked-bundle" and read_manifest(b)["kind"] == "baked"
+    first = (b / "manifest.json").stat().st_mtime_ns
+    assert bundle_for_run(run, quiet=True, kind="baked") == b and (b / "manifest.json").stat().st_mtime_ns == first
+    m = json.loads((b / "manifest.json").read_text())
+    del m["field"]["dims"]  # a baked bundle of the first layout (the whole scene box)
+    (b / "manifest.json").write_text(json.dumps(m))
+    bundle_for_run(run, quiet=True, kind="baked", bake=BakeConfig(resolution=16))
+    assert "dims" in read_manifest(b)["field"]
+    assert read_manifest(bundle_for_run(run, quiet=True)).get("kind", "neural") == "neural"

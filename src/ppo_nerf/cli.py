@@ -215,6 +215,9 @@ def _add_view(sub) -> None:
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--bundle", help="bundle folder made by `ppo-nerf export`")
     src.add_argument("--run", help="run folder: exported to RUN/bundle first (again when a newer checkpoint exists)")
+    s.add_argument("--format", choices=("neural", "baked"), default="neural",
+                   help="with --run: neural (default; the field and the PPO policy in the shader, RUN/bundle) or "
+                        "baked (a voxel grid, one texel fetch per sample, RUN/baked-bundle; docs/web.md)")
     _add_server_args(s)
     s.set_defaults(func=cmd_view)
 

@@ -193,7 +193,7 @@ def cmd_view(args) -> int:
     from ppo_nerf.web.bundle import check_bundle
     from ppo_nerf.web.live import bundle_for_run, serve_until_interrupted
 
-    bundle = Path(args.bundle) if args.bundle else bundle_for_run(Path(args.run))
+    bundle = Path(args.bundle) if args.bundle else bundle_for_run(Path(args.run), kind=args.format)
     check_bundle(bundle)
     serve_until_interrupted(bundle, host=args.host, port=args.port, open_browser=not args.no_browser)
     return 0

@@ -34,6 +34,8 @@ def scene_info(data: SceneDataset) -> dict:
         "elevation_deg": float(elevation.median()),
         "aabb": data.aabb.tolist(),
         "first_c2w": cams.c2w[0].tolist(),
+        # Where the training views were taken from: the baked export colours each voxel as seen from them.
+        "camera_centres": [[round(float(v), 6) for v in c] for c in cams.c2w[:, :3, 3]],
     }
 
 

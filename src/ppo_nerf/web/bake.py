@@ -2,11 +2,15 @@
 one texel fetch per sample and no field arithmetic (a PlenOctree-style baked grid; docs/web.md says why this
 one).
 
-The grid covers the scene box (bounded scenes only, so far) at
-``resolution``^3 voxels, one RGBA8 texel each, i along x, k along z (flat index ``(i r + j) r + k``):
+Voxels have the sides of a ``resolution``^3 lattice over the scene box (bounded scenes only, so far), but the
+grid keeps only the lattice's smallest box that holds every occupied voxel: (nx, ny, nz) voxels, one RGBA8
+texel each, i along x, k along z (flat index ``(i ny + j) nz + k``). The object's own box, not the scene's,
+so the same texture memory buys finer voxels:
 
-- an occupied voxel: rgb = the field's colour at its centre averaged over ``directions`` view directions
-  (diffuse), a = q in 1..255, its opacity over one voxel's length, ``1 - exp(-sigma h)``, times 255;
+- an occupied voxel: rgb = the field's colour at its centre, averaged over view directions from the training
+  cameras (or a Fibonacci sphere where the run has none), each weighted by how squarely it faces the surface
+  (the density's gradient): a direction from behind the surface was never trained, and its colour is
+  anything; a = q in 1..255, its opacity over one voxel's length, ``1 - exp(-sigma h)``, times 255;
 - an empty voxel (a = 0): r = D, the Chebyshev distance in voxels to the nearest occupied one (capped at
   255), so a ray skips the (2D - 1)^3 voxels around it that are all empty in one step.
 
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import torch
@@ -31,6 +36,8 @@ BAKED_KIND = "baked"
 """``manifest["kind"]`` of a baked bundle (a neural one says "neural", or nothing: bundles before the key)."""
 VOXELS = "baked.voxels"
 ALPHA = "baked.alpha"
+FACING_FLOOR = 1e-4
+"""Weight of a view direction that meets the surface from behind: the mean stays defined where none faces it."""
 MAX_DISTANCE = 255
 """Cap of the distance a voxel's r stores (uint8)."""
 
@@ -39,14 +46,17 @@ MAX_DISTANCE = 255
 class BakeConfig:
     """How the field is sampled into the grid."""
 
-    resolution: int = 128
-    """Voxels per side of the unit cube."""
+    resolution: int = 256
+    """Voxels per side of the scene box (the voxel's size); the grid itself spans only the occupied part."""
     samples_per_voxel: float = 2.0
     """Marching steps per voxel side (the step is the smallest voxel side / this)."""
     directions: int = 16
-    """View directions (a Fibonacci sphere) the diffuse colour averages over."""
-    supersample: int = 2
-    """Density points per voxel side, averaged (box-filtered density: thin parts are not missed between centres)."""
+    """View directions the diffuse colour averages over: towards this many training cameras, evenly spaced
+    in their order (a Fibonacci sphere of this many where the run records no cameras)."""
+    supersample: int = 1
+    """Density points per voxel side, averaged (a box-filtered density, so that thin parts are not missed
+    between centres). 1, the centre alone, is as good on lego at 256: 0.04 dB closer to the photos and
+    0.15 dB closer to the field than 2 (docs/benchmarks.md)."""
     early_termination: float = 1e-4
     """Transmittance below which the viewer stops a ray."""
     chunk: int = 1 << 16
@@ -107,20 +117,35 @@ def _density(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig) -> torch.Tens
     return out
 
 
-@torch.no_grad()
-def _colour(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig) -> torch.Tensor:
-    """The field's colour at each voxel's centre, averaged over the view directions (V, 3)."""
+def view_directions(points: torch.Tensor, cameras: Optional[torch.Tensor], n: int) -> torch.Tensor:
+    """(P, V, 3) unit directions along which voxel centres ``points`` (P, 3) are seen: from ``n`` of the
+    training ``cameras`` (C, 3) world positions, evenly spaced in their order, or a Fibonacci sphere of ``n``."""
+    if cameras is None or len(cameras) == 0:
+        return fibonacci_directions(n).to(points)[None].expand(len(points), -1, -1)
+    pick = cameras[torch.linspace(0, len(cameras) - 1, min(n, len(cameras))).round().long()].to(points)
+    return F.normalize(points[:, None, :] - pick[None], dim=-1)
+
+
+def _colour(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig, cameras: Optional[torch.Tensor]) -> torch.Tensor:
+    """The field's colour at each voxel's centre (V, 3): the mean over its view directions, each weighted by
+    how squarely it meets the surface (its cosine with the density gradient, at least FACING_FLOOR)."""
     dev = _device(model)
-    dirs = fibonacci_directions(cfg.directions).to(dev)
+    n = cfg.directions if cameras is None else min(cfg.directions, len(cameras))
     out = torch.zeros(len(flat), 3)
-    step = max(cfg.chunk // cfg.directions, 1)
+    step = max(cfg.chunk // n, 1)
     for a in range(0, len(flat), step):
         part = flat[a:a + step]
         x = model.space.from_unit(_unit_points(part, cfg.resolution, torch.full((3,), 0.5)).to(dev))
-        xs = x[:, None, :].expand(-1, len(dirs), -1).reshape(-1, 3)
-        ds = dirs[None].expand(len(part), -1, -1).reshape(-1, 3)
-        _, rgb = model.field(xs, ds)
-        out[a:a + len(part)] = rgb.view(len(part), len(dirs), 3).mean(1).cpu()
+        with torch.enable_grad():
+            x.requires_grad_(True)
+            (grad,) = torch.autograd.grad(model.field.density(x).sum(), x)
+        x = x.detach()
+        d = view_directions(x, cameras, n)  # (P, V, 3)
+        w = (d * F.normalize(grad, dim=-1)[:, None, :]).sum(-1).clamp_min(0.0) + FACING_FLOOR  # (P, V)
+        with torch.no_grad():
+            _, rgb = model.field(x[:, None, :].expand(-1, d.shape[1], -1).reshape(-1, 3), d.reshape(-1, 3))
+        rgb = rgb.view(len(part), -1, 3)
+        out[a:a + len(part)] = ((w[..., None] * rgb).sum(1) / w.sum(1, keepdim=True)).cpu()
     return out
 
 
@@ -148,9 +173,28 @@ def alpha_table(step: float, voxel: float) -> np.ndarray:
     return a.astype(np.float32)
 
 
+@dataclass
+class BakedGrid:
+    """What :func:`bake` makes: the voxels of the occupied box and what places them in the world."""
+
+    voxels: np.ndarray  # (nx, ny, nz, 4) uint8
+    alpha: np.ndarray  # (256,) float32: each q's opacity over one marching step
+    first: tuple[int, int, int]  # the box's first voxel on the resolution^3 lattice of the scene box
+    box: tuple[list[float], list[float]]  # the box in world units: lo, hi (x, y, z)
+
+
+def occupied_box(ijk: torch.Tensor, r: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """First voxel and size (3,) int of the smallest box of the r^3 lattice holding every voxel ``ijk`` (N, 3)
+    (a single voxel at the lattice's corner where there is none)."""
+    if len(ijk) == 0:
+        return torch.zeros(3, dtype=torch.int64), torch.ones(3, dtype=torch.int64)
+    first = ijk.amin(0)
+    return first, ijk.amax(0) + 1 - first
+
+
 @torch.no_grad()
-def bake(model: NGPModel, cfg: BakeConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The voxels (r, r, r, 4) uint8 and the alpha table (256,) float32 of ``model``."""
+def bake(model: NGPModel, cfg: BakeConfig, cameras: Optional[torch.Tensor] = None) -> BakedGrid:
+    """The baked grid of ``model``; ``cameras`` (C, 3): the training cameras' world positions, if known."""
     if model.space.unbounded:
         raise PPONeRFError("--format baked: unbounded scenes are not baked yet (export the neural bundle: --format neural)")
     model = model.eval()
@@ -161,11 +205,20 @@ def bake(model: NGPModel, cfg: BakeConfig) -> tuple[np.ndarray, np.ndarray]:
     q = torch.round(alpha_from_density(sigma, h).clamp(0, 1) * 255.0).to(torch.uint8)
     keep = q > 0
     flat, q = flat[keep], q[keep]
-    rgb = torch.round(_colour(model, flat, cfg).clamp(0, 1) * 255.0).to(torch.uint8)
-    voxels = torch.zeros(r ** 3, 4, dtype=torch.uint8)
-    occupied = torch.zeros(r ** 3, dtype=torch.bool)
-    occupied[flat] = True
-    voxels[:, 0] = chebyshev_distance(occupied.view(r, r, r)).view(-1)
-    voxels[flat, :3] = rgb
-    voxels[flat, 3] = q
-    return voxels.view(r, r, r, 4).numpy(), alpha_table(step_length(model, cfg), h)
+    rgb = torch.round(_colour(model, flat, cfg, cameras).clamp(0, 1) * 255.0).to(torch.uint8)
+    ijk = torch.stack([flat // (r * r), (flat // r) % r, flat % r], -1)
+    first, size = occupied_box(ijk, r)
+    nx, ny, nz = size.tolist()
+    local = ijk - first
+    at = (local[:, 0] * ny + local[:, 1]) * nz + local[:, 2]
+    voxels = torch.zeros(nx * ny * nz, 4, dtype=torch.uint8)
+    occupied = torch.zeros(nx * ny * nz, dtype=torch.bool)
+    occupied[at] = True
+    voxels[:, 0] = chebyshev_distance(occupied.view(nx, ny, nz)).view(-1)
+    voxels[at, :3] = rgb
+    voxels[at, 3] = q
+    lo, hi = model.space.aabb.detach().cpu().double()
+    side = (hi - lo) / r
+    box = ((lo + first.double() * side).tolist(), (lo + (first + size).double() * side).tolist())
+    return BakedGrid(voxels=voxels.view(nx, ny, nz, 4).numpy(), alpha=alpha_table(step_length(model, cfg), h),
+                     first=tuple(first.tolist()), box=box)

@@ -1,7 +1,8 @@
 """The baked bundle (``web/bake.py`` makes its grid): writing it, reading it back, and its PyTorch reference
 renderer, the one the viewer's baked marching pass (``static/baked.js``) follows step for step.
 
-The march, per ray (bounded scenes): the slab test against the box gives [near, far]; samples sit on the
+The march, per ray (bounded scenes): the slab test against the grid's box (``field.box``: the occupied part of
+the scene box) gives [near, far]; samples sit on the
 lattice ``t_i = near + (i + 0.5) step``; each reads the voxel containing it (nearest, one texel fetch):
 
 - occupied (a > 0): composite ``alpha[a]`` with the voxel's colour front to back, go to i + 1;
@@ -33,29 +34,37 @@ from .export import FORMAT, FORMAT_VERSION, ExportSummary, _camera_section, _che
     copy_viewer
 
 
-def baked_sections(model: NGPModel, cfg: BakeConfig, w: _Writer) -> tuple[dict, dict]:
+def baked_sections(model: NGPModel, cfg: BakeConfig, w: _Writer,
+                   cameras: Optional[torch.Tensor] = None) -> tuple[dict, dict]:
     """The manifest's ``field`` and ``sampler`` sections of a baked bundle, its tensors added to ``w``."""
-    voxels, alpha = bake(model, cfg)
-    w.add(VOXELS, voxels)
-    w.add(ALPHA, alpha)
+    grid = bake(model, cfg, cameras)
+    w.add(VOXELS, grid.voxels)
+    w.add(ALPHA, grid.alpha)
     r = cfg.resolution
+    dims = list(grid.voxels.shape[:3])
     step = step_length(model, cfg)
-    field = {"type": BAKED_KIND, "resolution": r, "voxels": VOXELS, "alpha": ALPHA,
+    field = {"type": BAKED_KIND, "resolution": r, "dims": dims, "first": list(grid.first),
+             "box": [list(grid.box[0]), list(grid.box[1])], "voxels": VOXELS, "alpha": ALPHA,
              "voxel_size": voxel_size(model, r), "directions": cfg.directions, "supersample": cfg.supersample,
-             "layout": "uint8 (r, r, r, 4), flat index (i r + j) r + k, i along x; a > 0: rgb colour, a = "
-                       "255 (1 - exp(-sigma voxel_size)); a = 0: r = Chebyshev distance in voxels to an occupied one",
-             "colour": "the field's colour at the voxel centre, mean over a Fibonacci sphere of directions"}
-    sampler = {"kind": BAKED_KIND, "modes": [BAKED_KIND], "step": step, "max_steps": max_steps(r, cfg.samples_per_voxel),
+             "layout": "uint8 (nx, ny, nz, 4) = dims, flat index (i ny + j) nz + k, i along x, over box (the "
+                       "occupied part of a resolution^3 lattice of the scene box, from its voxel first); a > 0: rgb "
+                       "colour, a = 255 (1 - exp(-sigma voxel_size)); a = 0: r = Chebyshev distance in voxels to an "
+                       "occupied one",
+             "colour": "the field's colour at the voxel centre, mean over directions from "
+                       + ("the training cameras" if cameras is not None and len(cameras) else "a Fibonacci sphere")
+                       + ", weighted by their cosine with the density gradient"}
+    sampler = {"kind": BAKED_KIND, "modes": [BAKED_KIND], "step": step, "max_steps": max_steps(grid.box, step),
                "early_termination": cfg.early_termination, "n_bins": 255,
-               "occupied_fraction": float((voxels[..., 3] > 0).mean()),
+               "occupied_fraction": float((grid.voxels[..., 3] > 0).mean()),  # of the box's voxels
                "march": "t_i = near + (i + 0.5) step; occupied: composite alpha[a]; empty: jump past the box of "
                         "voxels within D - 1 (web/baked_bundle.py)"}
     return field, sampler
 
 
-def max_steps(resolution: int, samples_per_voxel: float) -> int:
+def max_steps(box, step: float) -> int:
     """Fetches a ray may take: every lattice sample along the box's diagonal (an upper bound, for the loop)."""
-    return int(math.ceil(math.sqrt(3.0) * resolution * samples_per_voxel)) + 2
+    diagonal = math.dist(box[0], box[1])
+    return int(math.ceil(diagonal / step)) + 2
 
 
 def export_baked(model: NGPModel, info: dict, background, output: Path, step: int, source: dict,
@@ -64,7 +73,8 @@ def export_baked(model: NGPModel, info: dict, background, output: Path, step: in
     output = Path(output)
     _check_output(output)
     w = _Writer()
-    field, sampler = baked_sections(model, cfg, w)
+    cameras = info.get("camera_centres")
+    field, sampler = baked_sections(model, cfg, w, None if cameras is None else torch.tensor(cameras, dtype=torch.float32))
     blob = w.blob()
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "kind": BAKED_KIND, "created_by": f"ppo-nerf {__version__}",
@@ -90,15 +100,16 @@ class BakedScene:
 
     def __init__(self, manifest: dict, tensors: dict):
         f, s = manifest["field"], manifest["sampler"]
-        r = f["resolution"]
+        dims = [int(n) for n in f["dims"]]
         v = tensors.get(f.get("voxels"))
         a = tensors.get(f.get("alpha"))
-        if v is None or a is None or v.dtype != np.uint8 or list(v.shape) != [r, r, r, 4] or a.shape != (256,):
-            raise BundleError(f"the baked tensors are not uint8 ({r}, {r}, {r}, 4) voxels and a 256-entry alpha table")
-        self.r = r
+        if v is None or a is None or v.dtype != np.uint8 or list(v.shape) != [*dims, 4] or a.shape != (256,):
+            raise BundleError(f"the baked tensors are not uint8 ({', '.join(map(str, dims))}, 4) voxels and a "
+                              "256-entry alpha table")
+        self.dims = torch.tensor(dims, dtype=torch.int64)
         self.voxels = torch.from_numpy(v.reshape(-1, 4).astype(np.int64))
         self.alpha = torch.from_numpy(a.astype(np.float32))
-        self.aabb = torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32)
+        self.aabb = torch.tensor(f["box"], dtype=torch.float32)  # the grid's box: where the march runs
         self.background = torch.tensor(manifest["scene"]["background"], dtype=torch.float32)
         self.step = float(np.float32(s["step"]))
         self.max_steps = int(s["max_steps"])
@@ -132,4 +143,19 @@ def export_baked_run(run_dir: Path, output: Path, cfg: BakeConfig, include_sourc
     source = {"method": cfg_run.method, "checkpoint": path.name}
     if include_source:
         source["run"] = str(Path(run_dir).resolve())
-    return export_baked(model, read_scene_info(Path(run_dir)), cfg_run.background, Path(output), step, source, cfg)
+    info = read_scene_info(Path(run_dir))
+    if "camera_centres" not in info:  # a run from before scene.json had them: its dataset's, where it is at hand
+        info["camera_centres"] = _training_cameras(cfg_run)
+    return export_baked(model, info, cfg_run.background, Path(output), step, source, cfg)
+
+
+def _training_cameras(cfg_run) -> Optional[list]:
+    """The training cameras' centres read from the run's dataset, or None where it cannot be read."""
+    from ppo_nerf.data.dataset import load_dataset
+    from ppo_nerf.errors import PPONeRFError
+
+    try:
+        data = load_dataset(cfg_run.data, "train", cfg_run.downscale)
+    except (PPONeRFError, OSError):
+        return None
+    return data.cameras.c2w[:, :3, 3].tolist()

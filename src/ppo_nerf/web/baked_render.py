@@ -17,7 +17,7 @@ MAX_LATTICE = 1e7
 
 
 def slab(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """near, far of each ray against the box, as glsl.js's intersectBox (the 1e-12 guard, near >= 0)."""
+    """near, far of each ray against the grid's box, as glsl.js's intersectBox (the 1e-12 guard, near >= 0)."""
     lo, hi = scene.aabb
     dd = torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
     inv = 1.0 / dd
@@ -30,7 +30,7 @@ def slab(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Ten
 def box_exit(scene: BakedScene, o, d, v, dist) -> torch.Tensor:
     """Where each ray leaves the box of voxels within ``dist - 1`` of voxel ``v`` (R, 3) int."""
     lo, hi = scene.aabb
-    h = (hi - lo) / scene.r
+    h = (hi - lo) / scene.dims.float()
     reach = (dist - 1)[:, None]
     blo = lo + (v - reach).float() * h
     bhi = lo + (v + 1 + reach).float() * h
@@ -45,7 +45,7 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
     o, d = o.float(), d.float()
     lo, hi = scene.aabb
     ext = hi - lo
-    r, step = scene.r, scene.step
+    dims, step = scene.dims, scene.step
     near, far = slab(scene, o, d)
     i = torch.zeros(len(o), dtype=torch.int64)
     T = torch.ones(len(o))
@@ -59,8 +59,8 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
         if not bool(active.any()):
             break
         u = ((o + d * t[:, None] - lo) / ext).clamp(0.0, 1.0)
-        v = (u * r).floor().long().clamp(0, r - 1)
-        texel = scene.voxels[(v[:, 0] * r + v[:, 1]) * r + v[:, 2]]
+        v = torch.minimum((u * dims.float()).floor().long().clamp_min(0), dims - 1)
+        texel = scene.voxels[(v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]]
         n += active.long()
         occupied = texel[:, 3] > 0
         alpha = scene.alpha[texel[:, 3]]

@@ -48,16 +48,30 @@ def check_host(host: str) -> None:
         raise PPONeRFError(f"--host {host}: not an address of this machine ({e})") from None
 
 
-def bundle_for_run(run_dir: Path, quiet: bool = False) -> Path:
-    """RUN/bundle, (re-)exported where it is missing, of an older format or older than the run's latest
-    checkpoint."""
+BUNDLE_FOLDERS = {"neural": "bundle", "baked": "baked-bundle"}
+"""Where ``view --run RUN`` keeps each kind of bundle, in the run folder."""
+
+
+def bundle_for_run(run_dir: Path, quiet: bool = False, kind: str = "neural", bake=None) -> Path:
+    """RUN/bundle (``kind`` neural) or RUN/baked-bundle (baked, with the BakeConfig ``bake``, the default's
+    where None), (re-)exported where it is missing, of an older format or kind, or older than the run's
+    latest checkpoint."""
     run_dir = Path(run_dir)
-    bundle = run_dir / "bundle"
+    bundle = run_dir / BUNDLE_FOLDERS[kind]
     ckpts = list_checkpoints(run_dir)
     manifest = bundle / "manifest.json"
-    current = (bundle_manifest(manifest) or {}).get("format_version") == FORMAT_VERSION
+    m = bundle_manifest(manifest) or {}
+    current = m.get("format_version") == FORMAT_VERSION and m.get("kind", "neural") == kind
+    if kind == "baked":
+        current = current and "dims" in m.get("field", {})  # baked bundles of the first layout: the whole box
     if not ckpts or not current or manifest.stat().st_mtime < ckpts[-1].stat().st_mtime:
-        summary = export_run(run_dir, bundle)
+        if kind == "baked":
+            from .bake import BakeConfig
+            from .baked_bundle import export_baked_run
+
+            summary = export_baked_run(run_dir, bundle, bake or BakeConfig())
+        else:
+            summary = export_run(run_dir, bundle)
         if not quiet:
             print(format_summary(summary))
     return bundle

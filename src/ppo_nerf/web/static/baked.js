@@ -1,4 +1,5 @@
-// The baked bundle's renderer (manifest kind "baked"): one RGBA8UI 3D texture of voxels, one marching pass with
+// The baked bundle's renderer (manifest kind "baked"): one RGBA8UI 3D texture of voxels (field.dims, over the
+// occupied box field.box, not the whole scene box), one marching pass with
 // one texel fetch per sample and no field arithmetic. The march is src/ppo_nerf/web/baked_render.py's, line for
 // line (that is the reference the browser is tested against): the lattice t_i = near + (i + 0.5) step, an
 // occupied voxel composited with its alpha[a], an empty one (r = D) jumped past the box of voxels within D - 1.
@@ -13,15 +14,15 @@ export const BAKED_KIND = "baked";
 /** Fragment shader of the baked marching pass. */
 export function bakedFS(manifest) {
   const s = manifest.sampler;
-  const R = manifest.field.resolution;
+  const [NX, NY, NZ] = manifest.field.dims;
   return HEADER + "precision highp usampler3D;\n" + CAMERA + `
 uniform usampler3D uVoxels;   // rgb colour, a = opacity code; a = 0: r = distance to an occupied voxel
 layout(std140) uniform AlphaLut { vec4 uAlpha[64]; };
 uniform vec3 uBackground;
-uniform vec3 uExt;            // the box's sides
+uniform vec3 uExt;            // the grid box's sides
 uniform vec3 uVoxel;          // a voxel's sides
 uniform float uStep;
-const int R = ${R};
+const ivec3 DIMS = ivec3(${NX}, ${NY}, ${NZ});
 layout(location = 0) out vec4 oColor;
 layout(location = 1) out vec4 oOpacity;
 void main() {
@@ -40,8 +41,8 @@ void main() {
     float t = near + (float(i) + 0.5) * uStep;
     if (!(t < far) || T < ${glslFloat(s.early_termination)}) break;
     vec3 u = clamp((o + d * t - uAabbMin) / uExt, 0.0, 1.0);
-    ivec3 v = clamp(ivec3(floor(u * float(R))), ivec3(0), ivec3(R - 1));
-    uvec4 texel = texelFetch(uVoxels, v.zyx, 0);   // flat index (i * r + j) * r + k, i along x
+    ivec3 v = min(max(ivec3(floor(u * vec3(DIMS))), ivec3(0)), DIMS - 1);
+    uvec4 texel = texelFetch(uVoxels, v.zyx, 0);   // flat index (i * ny + j) * nz + k, i along x
     n++;
     int q = int(texel.a);
     if (q > 0) {
@@ -78,22 +79,25 @@ export class BakedRenderer {
     this.policyWeights = null;
     this.programs = {};
     const f = manifest.field;
-    const R = f.resolution;
-    checkCapabilities(gl, { textureSize: 1, uniformBlockBytes: 1024, uniformBlocks: 1, texture3d: R });
+    const [NX, NY, NZ] = f.dims;
+    checkCapabilities(gl, { textureSize: 1, uniformBlockBytes: 1024, uniformBlocks: 1, texture3d: Math.max(NX, NY, NZ) });
     const voxels = tensors.raw(f.voxels);
-    if (voxels.length !== R * R * R * 4) throw new ViewerError(`tensor ${f.voxels}: ${voxels.length} bytes, not ${R}^3 x 4`);
+    if (voxels.length !== NX * NY * NZ * 4) {
+      throw new ViewerError(`tensor ${f.voxels}: ${voxels.length} bytes, not ${NX} x ${NY} x ${NZ} x 4`);
+    }
     this.voxelTex = gl.createTexture();
     gl.bindTexture(gl.TEXTURE_3D, this.voxelTex);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-    gl.texImage3D(gl.TEXTURE_3D, 0, gl.RGBA8UI, R, R, R, 0, gl.RGBA_INTEGER, gl.UNSIGNED_BYTE, voxels);
+    gl.texImage3D(gl.TEXTURE_3D, 0, gl.RGBA8UI, NZ, NY, NX, 0, gl.RGBA_INTEGER, gl.UNSIGNED_BYTE, voxels);
     for (const k of [gl.TEXTURE_MIN_FILTER, gl.TEXTURE_MAG_FILTER]) gl.texParameteri(gl.TEXTURE_3D, k, gl.NEAREST);
     const alpha = tensors.raw(f.alpha);
     if (alpha.length !== 256) throw new ViewerError(`tensor ${f.alpha}: ${alpha.length} entries, not 256`);
     this.alphaUbo = uniformBuffer(gl, Float32Array.from(alpha));
     const fr = Math.fround;
-    const [lo, hi] = manifest.scene.aabb;
+    this.box = f.box; // the march runs in the grid's box, not the scene's
+    const [lo, hi] = this.box;
     this.ext = lo.map((v, a) => fr(fr(hi[a]) - fr(v)));
-    this.voxel = this.ext.map((e) => fr(e / R)); // as PyTorch: (hi - lo) / r in float32
+    this.voxel = this.ext.map((e, a) => fr(e / f.dims[a])); // as PyTorch: (hi - lo) / dims in float32
     this.vao = gl.createVertexArray();
   }
 
@@ -120,7 +124,7 @@ export class BakedRenderer {
     gl.bindFramebuffer(gl.FRAMEBUFFER, targets.work.fb);
     gl.viewport(0, 0, cam.width, cam.height);
     gl.useProgram(march.program);
-    setCameraUniforms(gl, u, cam, this.manifest.scene.aabb, 1, opts.jitter);
+    setCameraUniforms(gl, u, cam, this.box, 1, opts.jitter);
     gl.uniform3fv(u.uExt, this.ext);
     gl.uniform3fv(u.uVoxel, this.voxel);
     gl.uniform1f(u.uStep, this.manifest.sampler.step);
