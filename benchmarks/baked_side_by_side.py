@@ -1,5 +1,5 @@
 """Side by side on two lego test views: photo, the field (PyTorch), the baked bundle (its PyTorch reference),
-and both error maps (|error| x 5), written to docs/figures/baked_vs_field_lego_192.png. Paths as in
+and both error maps (|error| x 5), written to --output (docs/figures/baked_vs_field_lego_256.png in docs/benchmarks.md). Paths as in
 docs/benchmarks.md.
 
     python benchmarks/baked_side_by_side.py --run RUN --bundle BAKED_BUNDLE [--views 2 8] --output PNG
@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--run", type=Path, required=True)
     ap.add_argument("--bundle", type=Path, required=True, help="the run's baked bundle (export --format baked)")
     ap.add_argument("--views", type=int, nargs="+", default=[2, 8], help="test view indices")
-    ap.add_argument("--output", type=Path, default=Path("docs/figures/baked_vs_field_lego_192.png"))
+    ap.add_argument("--output", type=Path, default=Path("docs/figures/baked_vs_field_lego_256.png"))
     args = ap.parse_args()
     cfg, model, _, _ = load_run(args.run, torch.device("cpu"))
     data = load_dataset(cfg.data, "test", cfg.downscale)
