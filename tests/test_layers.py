@@ -16,7 +16,8 @@ ROOT = Path(ppo_nerf.__file__).parent
 
 LAYERS = [
     # 0: what everything may use
-    ["ppo_nerf", "ppo_nerf.errors", "ppo_nerf.exit_codes", "ppo_nerf.files", "ppo_nerf.mlp", "ppo_nerf.adam", "ppo_nerf.collectives"],
+    ["ppo_nerf", "ppo_nerf.errors", "ppo_nerf.exit_codes", "ppo_nerf.files", "ppo_nerf.mlp", "ppo_nerf.adam", "ppo_nerf.collectives",
+     "ppo_nerf.choices"],
     # 1: the vocabulary and the building blocks
     ["ppo_nerf.rays", "ppo_nerf.space", "ppo_nerf.rendering", "ppo_nerf.losses", "ppo_nerf.data", "ppo_nerf.encodings", "ppo_nerf.rl",
      "ppo_nerf.capture"],

@@ -182,3 +182,37 @@ def test_no_function_over_80_lines():
                   if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
                   and node.end_lineno - node.lineno + 1 > 80)
     assert not long, f"functions over 80 lines: {long}"
+
+
+def test_every_choice_is_a_literal_checked_at_construction():
+    """House part 4: each choice of a config is a ``Literal`` (no string setting is checked by hand), and
+    a value outside it is refused when the config is made, with the class and the setting named."""
+    import dataclasses
+    import typing
+
+    from ppo_nerf.choices import Choices, choices_of
+    from ppo_nerf.configs import ModelConfig, RunConfig, SamplerConfig
+    from ppo_nerf.encodings.hash_grid import HashGridConfig
+    from ppo_nerf.errors import PPONeRFError
+    from ppo_nerf.fields.ngp import NGPFieldConfig
+    from ppo_nerf.rl.rewards import REWARDS
+    from ppo_nerf.samplers.ppo_config import PPOSamplerConfig
+
+    free_strings = {("RunConfig", "method"), ("RunConfig", "data"), ("RunConfig", "device")}  # names and paths
+
+    def walk(cls):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if dataclasses.is_dataclass(hints[f.name]):
+                yield from walk(hints[f.name])
+            elif hints[f.name] is str:
+                yield cls.__name__, f.name
+        if choices_of(cls):
+            assert issubclass(cls, Choices), f"{cls.__name__} has Literal settings but no check"
+
+    assert set(walk(RunConfig)) <= free_strings
+    assert choices_of(PPOSamplerConfig)["reward"] == tuple(REWARDS)
+    for cls, name in [(SamplerConfig, "kind"), (ModelConfig, "field_type"), (PPOSamplerConfig, "advantage"),
+                      (NGPFieldConfig, "mlp_backend"), (HashGridConfig, "backend")]:
+        with pytest.raises(PPONeRFError, match=f"{cls.__name__}.{name}: unknown 'bogus'; choose one of"):
+            cls(**{name: "bogus"})

@@ -33,6 +33,13 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _nonnegative_int(text: str) -> int:
+    v = int(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
+    return v
+
+
 def _nonnegative_float(text: str) -> float:
     v = float(text)
     if not v >= 0:
@@ -132,10 +139,10 @@ def _add_train(sub) -> None:
     s.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
                    help="the field's MLPs: auto (default: bf16 on a CPU with AMX-BF16 or AVX512-BF16, else fp32; "
                         "saved resolved in config.json), fp32 or bf16; a resumed run keeps its own")
-    s.add_argument("--appearance-dim", type=int, default=None, metavar="N",
+    s.add_argument("--appearance-dim", type=_nonnegative_int, default=None, metavar="N",
                    help="a learned N-wide appearance code per training image in the colour MLP, for photos whose "
                         "exposure or white balance differ (default 0: none); held-out views use the mean code")
-    s.add_argument("--depth-loss", type=float, default=None, metavar="W",
+    s.add_argument("--depth-loss", type=_nonnegative_float, default=None, metavar="W",
                    help="weight of the depth loss on pixels of known depth (the sparse depth maps process-data "
                         "writes from COLMAP's points; default: the preset's, 0.1 for ngp-capture, else 0)")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")

@@ -35,18 +35,65 @@ def cmd_process_data(args) -> int:
     return 0
 
 
+@dataclasses.dataclass(frozen=True)
+class ConfigFlag:
+    """A ``train`` flag that sets one config field: the one table ``build_train_config`` and
+    ``resume_config`` both read, so that no flag is copied onto the config by hand."""
+
+    dest: str
+    """The flag's argparse name (``--log2-hashmap-size``: ``log2_hashmap_size``)."""
+    path: str
+    """The config field it sets, dotted from RunConfig (``model.ngp.grid.log2_hashmap_size``)."""
+    on_resume: str
+    """"fixed": a resumed run keeps its own, and another value is an error (it would be another run);
+    "set": speed, memory or checkpoints only, so a resumed run takes the new value."""
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.dest.replace("_", "-")
+
+
+CONFIG_FLAGS = (
+    ConfigFlag("downscale", "downscale", "fixed"),
+    ConfigFlag("seed", "seed", "fixed"),
+    ConfigFlag("log2_hashmap_size", "model.ngp.grid.log2_hashmap_size", "fixed"),
+    ConfigFlag("samples_per_step", "train.target_samples_per_step", "fixed"),
+    ConfigFlag("appearance_dim", "model.ngp.appearance_dim", "fixed"),
+    ConfigFlag("depth_loss", "train.depth_loss", "fixed"),
+    ConfigFlag("keep_every", "train.keep_every", "set"),
+    ConfigFlag("checkpoint_seconds", "train.checkpoint_seconds", "set"),
+    ConfigFlag("render_chunk", "train.render_chunk", "set"),
+)
+"""Every ``train`` flag that is a config field. The budget (``--max-steps``, ``--max-time``) and
+``--precision`` (whose "auto" resolves per machine) are set by their own code below."""
+
+
+def _given(args, f: ConfigFlag):
+    """The flag's value; None where it is not given, or is "auto" for a fixed size (the preset's own
+    on a new run, the run's own on resume)."""
+    value = getattr(args, f.dest, None)
+    return None if value is None or (value == "auto" and f.on_resume == "fixed") else value
+
+
+def _get(cfg, path: str):
+    for part in path.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _set(cfg, path: str, value) -> None:
+    *parents, name = path.split(".")
+    for part in parents:
+        cfg = getattr(cfg, part)
+    setattr(cfg, name, value)
+
+
 def _set_budget(cfg, args) -> None:
     if args.max_steps is not None:
         cfg.train.max_steps = args.max_steps
         cfg.train.max_time = args.max_time
     elif args.max_time is not None:
         cfg.train.budget_by_time(args.max_time)
-    if args.keep_every is not None:
-        cfg.train.keep_every = args.keep_every
-    if args.checkpoint_seconds is not None:
-        cfg.train.checkpoint_seconds = args.checkpoint_seconds
-    if getattr(args, "render_chunk", None) is not None:  # speed and memory only: a resumed run may change it
-        cfg.train.render_chunk = args.render_chunk
 
 
 def build_train_config(args):
@@ -59,20 +106,13 @@ def build_train_config(args):
         print(f"training {args.preset} ({why}; --preset chooses another)", file=sys.stderr)
     cfg = preset(args.preset)
     cfg.data = str(args.data)
-    cfg.downscale = args.downscale if args.downscale is not None else 1
-    cfg.seed = args.seed if args.seed is not None else 0
     cfg.device = args.device
+    _check_appearance(cfg, getattr(args, "appearance_dim", None))
+    for f in CONFIG_FLAGS:
+        if _given(args, f) is not None:
+            _set(cfg, f.path, _given(args, f))
     _set_budget(cfg, args)
-    if args.log2_hashmap_size is not None:
-        cfg.model.ngp.grid.log2_hashmap_size = args.log2_hashmap_size
     cfg.model.ngp.precision = getattr(args, "precision", None) or "auto"
-    _set_appearance(cfg, getattr(args, "appearance_dim", None))
-    if getattr(args, "depth_loss", None) is not None:
-        if args.depth_loss < 0:
-            raise PPONeRFError(f"--depth-loss {args.depth_loss:g}: expected 0 (off) or a positive weight")
-        cfg.train.depth_loss = args.depth_loss
-    if getattr(args, "samples_per_step", None) is not None:
-        cfg.train.target_samples_per_step = args.samples_per_step
     return cfg
 
 
@@ -90,21 +130,10 @@ def default_preset(data: Path) -> tuple[str, str]:
     return "ngp-occ", "a bounded scene"
 
 
-def _set_appearance(cfg, dim) -> None:
-    """``--appearance-dim``: the hash-grid field's per-image codes (fields/ngp.py)."""
-    if dim is None:
-        return
-    if dim < 0:
-        raise PPONeRFError(f"--appearance-dim {dim}: expected 0 (none) or a positive width")
-    if dim > 0 and cfg.model.field_type != "ngp":
+def _check_appearance(cfg, dim) -> None:
+    """``--appearance-dim``: the hash-grid field's per-image codes (fields/ngp.py) only."""
+    if dim and cfg.model.field_type != "ngp":
         raise PPONeRFError(f"--appearance-dim: the {cfg.method!r} preset's field has no appearance embedding")
-    cfg.model.ngp.appearance_dim = dim
-
-
-def _explicit(args, name: str):
-    """A size flag's number (None where it is not given or is "auto": a resumed run keeps its own)."""
-    value = getattr(args, name, None)
-    return None if value in (None, "auto") else value
 
 
 def resume_config(args):
@@ -119,14 +148,14 @@ def resume_config(args):
         raise PPONeRFError(f"--resume {run}: the run is {cfg.method!r}, not --preset {args.preset!r}")
     if args.data is not None and Path(args.data).resolve() != Path(cfg.data).resolve():
         raise PPONeRFError(f"--resume {run}: the run trains on {cfg.data}, not --data {args.data}")
-    for flag, given, have in (("--downscale", args.downscale, cfg.downscale), ("--seed", args.seed, cfg.seed),
-                              ("--log2-hashmap-size", args.log2_hashmap_size, cfg.model.ngp.grid.log2_hashmap_size),
-                              ("--samples-per-step", _explicit(args, "samples_per_step"),
-                               cfg.train.target_samples_per_step),
-                              ("--appearance-dim", getattr(args, "appearance_dim", None), cfg.model.ngp.appearance_dim),
-                              ("--depth-loss", getattr(args, "depth_loss", None), cfg.train.depth_loss)):
-        if given is not None and given != have:
-            raise PPONeRFError(f"--resume {run}: the run has {flag} {have}; it cannot change on resume")
+    for f in CONFIG_FLAGS:
+        given, have = _given(args, f), _get(cfg, f.path)
+        if given is None:
+            continue
+        if f.on_resume == "set":
+            _set(cfg, f.path, given)
+        elif given != have:
+            raise PPONeRFError(f"--resume {run}: the run has {f.flag} {have}; it cannot change on resume")
     if args.overwrite:
         raise PPONeRFError("--resume continues a run; --overwrite would start it anew: give one of them")
     if cfg.model.ngp.precision == "auto":  # a config saved before the setting existed: that run trained fp32

@@ -9,8 +9,9 @@ from __future__ import annotations
 import dataclasses
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
+from ppo_nerf.choices import Choices
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.fields.nerf import NeRFFieldConfig
 from ppo_nerf.fields.ngp import NGPFieldConfig
@@ -24,10 +25,10 @@ from ppo_nerf.sizes import AUTO, Size
 
 
 @dataclass
-class SamplerConfig:
+class SamplerConfig(Choices):
     """Which sampler a model uses, and the settings of each kind (only the chosen one's matter)."""
 
-    kind: str = "occupancy"
+    kind: Literal["uniform", "occupancy", "hierarchical", "proposal", "ppo"] = "occupancy"
     """Which sampler: "uniform", "occupancy", "hierarchical" (original NeRF), "proposal" (mip-NeRF
     360's proposal networks) or "ppo"."""
     uniform: UniformSamplerConfig = field(default_factory=UniformSamplerConfig)
@@ -43,10 +44,10 @@ class SamplerConfig:
 
 
 @dataclass
-class ModelConfig:
+class ModelConfig(Choices):
     """The field and the sampler of a model."""
 
-    field_type: str = "ngp"
+    field_type: Literal["ngp", "nerf"] = "ngp"
     """Scene representation: "ngp" (hash grid + tiny MLPs) or "nerf" (positional encoding + 8x256 MLP)."""
     ngp: NGPFieldConfig = field(default_factory=NGPFieldConfig)
     """Settings of the hash-grid field."""

@@ -10,19 +10,23 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
+
+from ppo_nerf.choices import Choices
 
 from . import hash_grid_fast
 from .hash_grid_reference import GridLayout, compute_layout, reference_encode
 
 logger = logging.getLogger(__name__)
 
-BACKENDS = ("auto", "cpp", "torch", "reference")
+Backend = Literal["auto", "cpp", "torch", "reference"]
+"""``HashGridConfig.backend``'s choices."""
 
 
 @dataclass
-class HashGridConfig:
+class HashGridConfig(Choices):
     """Hyperparameters of the hash grid (paper defaults)."""
 
     n_levels: int = 16
@@ -37,7 +41,7 @@ class HashGridConfig:
     """N_max: resolution of the finest level; the caller sets it from the scene."""
     init_scale: float = 1e-4
     """Table entries are initialised uniformly in [-init_scale, init_scale]."""
-    backend: str = "auto"
+    backend: Backend = "auto"
     """"auto" (C++ on CPU where it builds, else torch), "cpp", "torch" or "reference"."""
 
 
@@ -46,8 +50,6 @@ class HashGridEncoding(torch.nn.Module):
 
     def __init__(self, cfg: HashGridConfig):
         super().__init__()
-        if cfg.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {cfg.backend!r}")
         self.cfg = cfg
         self.layout: GridLayout = compute_layout(cfg)
         self.out_dim: int = self.layout.n_levels * self.layout.n_features

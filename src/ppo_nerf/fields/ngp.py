@@ -4,22 +4,27 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Literal, Optional
 
 import torch
 from torch import nn
 
+from ppo_nerf.choices import Choices
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding
 from ppo_nerf.encodings.spherical_harmonics import sh_encode
 from ppo_nerf.fields.activations import trunc_exp
 from ppo_nerf.fields.fused_mlp import fused_mlp, reference_mlp
-from ppo_nerf.fields.precision import check_precision, compute_dtype
+from ppo_nerf.fields.precision import Precision, compute_dtype
 from ppo_nerf.mlp import mlp
 from ppo_nerf.space import SceneSpace
 
 
+MlpBackend = Literal["auto", "fused", "torch"]
+"""``NGPFieldConfig.mlp_backend``'s choices."""
+
+
 @dataclass
-class NGPFieldConfig:
+class NGPFieldConfig(Choices):
     """The Instant-NGP field: its hash encoding and the widths of its two tiny MLPs."""
 
     grid: HashGridConfig = field(default_factory=HashGridConfig)
@@ -32,11 +37,11 @@ class NGPFieldConfig:
     """Spherical-harmonics degree of the direction encoding (degree 4 = 16 coefficients)."""
     density_bias: float = -1.0
     """Added to the density pre-activation before exp, so a fresh field starts nearly empty."""
-    precision: str = "auto"
+    precision: Precision = "auto"
     """The MLPs' compute precision: "fp32", "bf16" (fp32 master weights; rendering stays fp32) or
     "auto", which training resolves once to bf16 on a CPU with bf16 units, else fp32, and saves
     (fields/precision.py). A field built from an unresolved "auto" runs fp32."""
-    mlp_backend: str = "auto"
+    mlp_backend: MlpBackend = "auto"
     """"fused" (one autograd node per MLP, fields/fused_mlp.py), "torch" (nn.Sequential under
     autocast, the reference) or "auto": fused on the CPU, torch elsewhere."""
     appearance_dim: int = 0
@@ -51,8 +56,6 @@ class NGPFieldConfig:
     coarse_to_fine_levels: int = 4
     """Levels open from the start when ``coarse_to_fine`` is above 0."""
 
-
-MLP_BACKENDS = ("auto", "fused", "torch")
 
 
 class NGPField(nn.Module):
@@ -79,9 +82,7 @@ class NGPField(nn.Module):
             self.register_buffer("level_weights", level_weights(cfg, 0.0))
         else:
             self.level_weights = None
-        self.dtype = compute_dtype(check_precision(cfg.precision))
-        if cfg.mlp_backend not in MLP_BACKENDS:
-            raise ValueError(f"mlp_backend must be one of {MLP_BACKENDS}, got {cfg.mlp_backend!r}")
+        self.dtype = compute_dtype(cfg.precision)
 
     def _mlp(self, net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         """net(x) in the field's precision (the result in that dtype)."""

@@ -22,7 +22,9 @@ and most NeRF code run. The CPU's matmuls are left as they are (bit-identical ru
 from __future__ import annotations
 
 import logging
+import typing
 from pathlib import Path
+from typing import Literal
 
 import torch
 
@@ -30,7 +32,9 @@ from ppo_nerf.errors import PPONeRFError
 
 logger = logging.getLogger(__name__)
 
-PRECISIONS = ("auto", "fp32", "bf16")
+Precision = Literal["auto", "fp32", "bf16"]
+"""``NGPFieldConfig.precision``'s choices (and ``--precision``'s)."""
+PRECISIONS = typing.get_args(Precision)
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 """/proc/cpuinfo flags of hardware bf16 matmul units (Intel AMX, AVX512-BF16; AMD Zen 4 has the latter)."""
 

@@ -12,6 +12,8 @@ all-skip and an all-sample mask both score 0 wherever the background alone is ri
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 
 
@@ -28,4 +30,6 @@ def additive_reward(mse: torch.Tensor, s_ratio: torch.Tensor, alpha: float = 100
     return -alpha * mse - cost * s_ratio
 
 
+Reward = Literal["paper", "additive"]
+"""``PPOSamplerConfig.reward``'s choices: the keys of ``REWARDS``."""
 REWARDS = {"paper": paper_reward, "additive": additive_reward}

@@ -74,12 +74,16 @@ class OccupancyGrid(nn.Module):
     def occupied(self, x: torch.Tensor) -> torch.Tensor:
         return self.binary[self.cell_index(x)]
 
-    def along(self, rays: RayBundle, starts: torch.Tensor, ends: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def along(self, rays: RayBundle, starts: torch.Tensor, ends: torch.Tensor,
+              with_alpha: bool = True) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
         """The grid at the midpoints of dense intervals (R, K): occupied (bool, and only where the
-        interval has positive length) and the cell's EMA opacity (0 where it has none)."""
+        interval has positive length) and, ``with_alpha``, the cell's EMA opacity (0 where it has none;
+        else None: the gather of a million cells is 3 % of an ngp-occ step, benchmarks/step_profile.py)."""
         valid = ends > starts
         cells = self.cell_index(rays.midpoints(starts, ends).reshape(-1, 3))
         occupied = self.binary[cells].view_as(starts) & valid
+        if not with_alpha:
+            return occupied, None
         alpha = torch.where(valid, self.occs[cells].view_as(starts), torch.zeros_like(starts))
         return occupied, alpha
 
@@ -153,5 +157,5 @@ class OccupancyGridSampler(Sampler):
     @torch.no_grad()
     def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
         starts, ends = uniform_bins(rays, self.cfg.n_bins, self.training)
-        keep, _ = self.grid.along(rays, starts, ends)
+        keep, _ = self.grid.along(rays, starts, ends, with_alpha=False)
         return pack_dense(starts, ends, terminate_early(rays, starts, ends, keep, density_fn, self.cfg.early_termination))

@@ -4,15 +4,16 @@ exploration and update (docs/ppo.md says which are the paper's and which are thi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
-from ppo_nerf.errors import PPONeRFError
+from ppo_nerf.choices import Choices
 from ppo_nerf.rl.ppo import PPOConfig
-from ppo_nerf.rl.rewards import REWARDS
+from ppo_nerf.rl.rewards import Reward
 from ppo_nerf.samplers.occupancy import OccupancyGridConfig
 
 
 @dataclass
-class PPOSamplerConfig:
+class PPOSamplerConfig(Choices):
     """The PPO sampling agent: its state, action, networks, reward, advantages, exploration and update
     (docs/ppo.md says which settings are the paper's and which are this project's)."""
 
@@ -22,7 +23,7 @@ class PPOSamplerConfig:
     """Fourier-feature frequencies L of the ray origin (Table 1: 10)."""
     dir_freqs: int = 4
     """Fourier-feature frequencies L of the ray direction (Table 1: 4)."""
-    occupancy_state: str = "alpha"
+    occupancy_state: Literal["none", "bits", "alpha"] = "alpha"
     """Extra state beyond the paper's, read from the occupancy grid at the 192 interval midpoints:
     "none" (the paper's state), "bits" (occupied or not) or "alpha" (the grid's EMA opacity of the
     cell, a coarse density estimate)."""
@@ -37,7 +38,7 @@ class PPOSamplerConfig:
     threshold: float = 0.3
     """At inference (and for the greedy field mask) an interval is sampled where its probability
     exceeds this: below 0.5 because missing a surface interval costs far more than an extra sample."""
-    reward: str = "additive"
+    reward: Reward = "additive"
     """"paper" (Eq. 1, rounding included) or "additive" (-alpha*MSE - cost*S, no rounding)."""
     alpha: float = 1000.0
     """Rendering-fidelity weight alpha (Table 1: 1000)."""
@@ -46,7 +47,7 @@ class PPOSamplerConfig:
     cost: float = 3.0
     """Cost per unit sampling ratio of the additive reward: each sampled interval costs cost/192
     (docs/ppo.md: 3 beat 5 and 10 on lego)."""
-    advantage: str = "counterfactual"
+    advantage: Literal["counterfactual", "ray"] = "counterfactual"
     """"counterfactual": per-bit R(m) - R(m with the bit flipped); "ray": R - V(s) for every bit."""
     rollout_rays: int = 1024
     """Rays per step whose every interval is evaluated (no gradient) for the PPO update."""
@@ -62,9 +63,9 @@ class PPOSamplerConfig:
     explore_decay: float = 0.3
     """Share of the training budget (steps or time) over which the exploration fraction falls
     linearly from ``explore_start`` to ``explore_end`` (0: ``explore_end`` from the start)."""
-    explore_sampler: str = "occupancy"
+    explore_sampler: Literal["occupancy", "uniform"] = "occupancy"
     """Policy-independent sampler of the exploration rays: "occupancy" or "uniform"."""
-    field_mask: str = "greedy"
+    field_mask: Literal["greedy", "sampled"] = "greedy"
     """Which mask the field trains on for policy rays: "greedy" (probability > threshold, what
     inference renders) or "sampled" (the stochastic action itself, as in the paper's loop). The
     PPO reward always scores the sampled action, from the rollout's full evaluation."""
@@ -74,14 +75,6 @@ class PPOSamplerConfig:
     """The PPO update."""
     occupancy: OccupancyGridConfig = field(default_factory=OccupancyGridConfig)
     """The grid used for gating, the extended state and exploration rays."""
-
-    def __post_init__(self) -> None:
-        choices = {"reward": tuple(REWARDS), "field_mask": ("greedy", "sampled"),
-                   "advantage": ("counterfactual", "ray"), "occupancy_state": ("none", "bits", "alpha"),
-                   "explore_sampler": ("occupancy", "uniform")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise PPONeRFError(f"unknown {name} {getattr(self, name)!r}: choose one of {', '.join(allowed)}")
 
     @property
     def uses_grid(self) -> bool:
