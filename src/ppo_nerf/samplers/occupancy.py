@@ -78,7 +78,8 @@ class OccupancyGrid(nn.Module):
               with_alpha: bool = True) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
         """The grid at the midpoints of dense intervals (R, K): occupied (bool, and only where the
         interval has positive length) and, ``with_alpha``, the cell's EMA opacity (0 where it has none;
-        else None: the gather of a million cells is 3 % of an ngp-occ step, benchmarks/step_profile.py)."""
+        else None). The occupancy sampler does without: the opacity's gather of 192 cells a ray was most
+        of the 99 -> 68 ms of the sampler's own time per lego step (docs/benchmarks.md, step profile)."""
         valid = ends > starts
         cells = self.cell_index(rays.midpoints(starts, ends).reshape(-1, 3))
         occupied = self.binary[cells].view_as(starts) & valid
