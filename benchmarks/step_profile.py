@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -40,6 +39,9 @@ from ppo_nerf.cli import make_parser
 from ppo_nerf.commands import build_train_config
 from ppo_nerf.engine import distributed
 from ppo_nerf.engine.trainer import Trainer
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from buddha_poses import cpu_model  # noqa: E402
 
 PARTS = ("rays", "sampler", "field forward", "render + loss", "backward", "Adam", "grid refresh", "PPO update", "rest")
 
@@ -151,8 +153,7 @@ def main(argv=None) -> int:
               f"{r['samples_per_ray']:.1f} samples/ray; ms per step: {parts}")
         for o in r["top_ops_profiled"][:8]:
             print(f"    {o['op']:40s} {o['self_ms_per_step']:7.1f} ms  {100 * o['share']:4.1f} %")
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.machine()) if Path("/proc/cpuinfo").is_file() else platform.machine()
+    cpu = cpu_model()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
         "command": "python benchmarks/step_profile.py " + " ".join(

@@ -4,7 +4,6 @@ returning its exit code (cli.py parses the arguments and turns errors into one l
 from __future__ import annotations
 
 import dataclasses
-
 import sys
 import time
 from pathlib import Path
@@ -29,8 +28,9 @@ def cmd_make_scene(args) -> int:
 def cmd_process_data(args) -> int:
     from ppo_nerf.capture.process import ProcessConfig, process_data
 
-    flags = ("output", "images", "video", "frames", "max_size", "feature_size", "max_features", "first_octave", "guided_matching", "min_pose_inliers", "camera_per_image",
-             "matcher", "min_registered", "overwrite", "seed", "verbose")
+    flags = ("output", "images", "video", "frames", "max_size", "feature_size", "max_features", "first_octave",
+             "guided_matching", "min_pose_inliers", "camera_per_image", "matcher", "min_registered", "overwrite",
+             "seed", "verbose")
     print(process_data(ProcessConfig(**{k: getattr(args, k) for k in flags}), log=print).summary())
     return 0
 
