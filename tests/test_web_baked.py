@@ -161,6 +161,10 @@ def test_truncated_and_corrupt_baked_bundles_are_one_line_errors(baked, tmp_path
     (b / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(BundleError, match="manifest.json: inconsistent"):
         load_baked(b)
+    del m["field"]["dims"]  # a bundle of the first layout (the whole scene box): one line, what to do
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="first layout .* export it again"):
+        load_baked(b)
 
 
 def test_neural_loader_refuses_a_baked_bundle(baked):

@@ -122,6 +122,9 @@ def load_baked(bundle: Path, verify: bool = True) -> tuple[dict, BakedScene]:
     manifest = read_manifest(bundle)
     if manifest.get("kind") != BAKED_KIND:
         raise BundleError(f"{Path(bundle) / 'manifest.json'}: not a baked bundle (kind {manifest.get('kind')!r})")
+    if "dims" not in manifest.get("field", {}):
+        raise BundleError(f"{Path(bundle) / 'manifest.json'}: a baked bundle of the first layout (no field.dims); "
+                          "export it again with ppo-nerf export --format baked")
     tensors = read_tensors(bundle, manifest, verify)
     try:
         return manifest, BakedScene(manifest, tensors)

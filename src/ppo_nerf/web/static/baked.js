@@ -79,6 +79,7 @@ export class BakedRenderer {
     this.policyWeights = null;
     this.programs = {};
     const f = manifest.field;
+    if (!Array.isArray(f.dims)) throw new ViewerError("manifest.json: a baked bundle of the first layout (no field.dims); export it again");
     const [NX, NY, NZ] = f.dims;
     checkCapabilities(gl, { textureSize: 1, uniformBlockBytes: 1024, uniformBlocks: 1, texture3d: Math.max(NX, NY, NZ) });
     const voxels = tensors.raw(f.voxels);
