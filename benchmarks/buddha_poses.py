@@ -124,14 +124,19 @@ def compare(dataset: Path, calib: dict) -> dict:
                                       "calibrated": float(np.median([calib[n][0][0, 0] for n in names]) * scale)}}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_sfm_flags(ap: argparse.ArgumentParser) -> None:
+    """process-data's copy size and SfM settings, as flags of a benchmark (None: process-data's choice)."""
     ap.add_argument("--max-size", type=int, default=480)
     ap.add_argument("--feature-size", type=int, default=3200)
     ap.add_argument("--max-features", type=int, default=None, help="None: process-data's choice")
     ap.add_argument("--first-octave", type=int, choices=(-1, 0), default=None, help="None: process-data's choice")
     ap.add_argument("--guided-matching", action=argparse.BooleanOptionalAction, default=None,
                     help="None: process-data's choice")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_sfm_flags(ap)
     ap.add_argument("--min-pose-inliers", type=int, default=50)
     ap.add_argument("--turn-every", type=int, default=0, help="turn every K-th photo a quarter (EXIF 6); 0: none")
     ap.add_argument("--out", type=Path, required=True)

@@ -31,7 +31,7 @@ from ppo_nerf.capture import poses as P
 from ppo_nerf.capture.process import ProcessConfig, process_data
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from buddha_poses import cpu_model  # noqa: E402
+from buddha_poses import add_sfm_flags, cpu_model  # noqa: E402
 
 
 def phone_photos(scene: Path, out: Path, upscale: int) -> tuple[list[str], tuple[int, int]]:
@@ -71,12 +71,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", type=Path, required=True, help="a make-scene --environment folder")
     ap.add_argument("--upscale", type=int, default=3)
-    ap.add_argument("--max-size", type=int, default=480)
-    ap.add_argument("--feature-size", type=int, default=3200)
-    ap.add_argument("--max-features", type=int, default=None, help="None: process-data's choice")
-    ap.add_argument("--first-octave", type=int, choices=(-1, 0), default=None, help="None: process-data's choice")
-    ap.add_argument("--guided-matching", action=argparse.BooleanOptionalAction, default=None,
-                    help="None: process-data's choice")
+    add_sfm_flags(ap)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
