@@ -50,7 +50,7 @@ def strings(obj):
 
 def test_manifest_contract(bundle, tiny_ppo_run):
     m = read_manifest(bundle)
-    assert m["format"] == "ppo-nerf-web" and m["format_version"] == FORMAT_VERSION == 2 and m["precision"] == "q8"
+    assert m["format"] == "ppo-nerf-web" and m["format_version"] == FORMAT_VERSION == 3 and m["precision"] == "q8"
     for key in ("scene", "camera", "field", "sampler", "tensors", "weights"):
         assert key in m
     assert len(m["camera"]["c2w"]) == 16 and m["camera"]["fov_x"] > 0
@@ -75,7 +75,9 @@ def test_manifest_contract(bundle, tiny_ppo_run):
         "decode": "float16(float32(q) * scale[row // block_rows]), round to nearest even"}
     assert m["tensors"][f"{table}.scale"]["shape"] == [-(-n_rows // HASH_BLOCK_ROWS)]
     r = m["sampler"]["occupancy"]["resolution"]
-    assert m["tensors"]["grid.occupied"]["shape"] == [r ** 3 // 8]
+    assert m["tensors"]["grid.binary"]["shape"] == [r ** 3 // 8]
+    assert m["tensors"]["grid.binary"]["storage"]["count"] == r ** 3
+    assert m["tensors"]["grid.occs"]["storage"]["scheme"] == "unit8"
     for f in ("index.html", "main.js", "renderer.js", "shaders.js", "camera.js", "gl.js", "loader.js", "style.css"):
         assert (bundle / f).is_file(), f
     # no local path: method, checkpoint file name and step only
@@ -196,7 +198,7 @@ def test_corrupt_bundles_name_the_file(bundle, tmp_path):
     m = json.loads((b / "manifest.json").read_text())
     m["format"] = "other"
     (b / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(BundleError, match="manifest.json: not a ppo-nerf-web v2 manifest"):
+    with pytest.raises(BundleError, match="manifest.json: not a ppo-nerf-web v3 manifest"):
         load_bundle(b)
     (b / "manifest.json").write_text("{broken")
     with pytest.raises(BundleError, match="malformed JSON"):
@@ -204,7 +206,7 @@ def test_corrupt_bundles_name_the_file(bundle, tmp_path):
     (b / "manifest.json").write_text("[1]")
     with pytest.raises(BundleError, match="not a JSON object"):
         load_bundle(b)
-    (b / "manifest.json").write_text('{"format": "ppo-nerf-web", "format_version": 2}')
+    (b / "manifest.json").write_text('{"format": "ppo-nerf-web", "format_version": 3}')
     with pytest.raises(BundleError, match="incomplete manifest"):
         load_bundle(b)
     with pytest.raises(BundleError, match="sampler 'ppo' is not in this bundle"):
@@ -226,7 +228,7 @@ def test_v1_bundle_gets_a_one_line_message(bundle_f16, tmp_path, capsys):
             read(b)
         msg = str(e.value)
         assert msg.startswith(f"{b / 'manifest.json'}: a ppo-nerf-web bundle of format version 1") and "\n" not in msg
-        assert "this version reads v2: re-export it with `ppo-nerf export" in msg
+        assert "this version reads v3: re-export it with `ppo-nerf export" in msg
     assert main(["view", "--bundle", str(b)]) == 2
     err = capsys.readouterr().err.strip()
     assert "format version 1" in err and "re-export" in err and len(err.splitlines()) == 1
@@ -295,14 +297,41 @@ def test_train_view_serves_a_live_bundle(tiny_scene, tmp_path, capsys):
 def test_modes_follow_the_sampler(name, modes):
     from ppo_nerf.configs import preset
     from ppo_nerf.pipeline import build_model
-    from ppo_nerf.web.export import build_bundle_tensors
+    from ppo_nerf.web.model_state import bundle_config, bundle_grid, bundle_state, modes_of
 
     cfg = preset(name)
     cfg.model.ngp.grid.log2_hashmap_size = 12
-    _, sampler, writer = build_bundle_tensors(build_model(cfg, torch.tensor([[-1.0] * 3, [1.0] * 3])), 1e-4)
-    assert sampler["modes"] == modes and sampler["kind"] == modes[0]
-    assert ("grid.occupied" in writer.tensors) == (name != "ngp-uniform")
-    assert ("policy.0.weight" in writer.tensors) == name.startswith("ppo")
+    model = build_model(cfg, torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    grid = bundle_grid(model)
+    bundled, state = bundle_config(model, grid), bundle_state(model, grid)
+    assert modes_of(bundled) == modes and bundled.sampler.kind == modes[0]
+    assert ("grid.binary" in state) == (name != "ngp-uniform")
+    assert ("agent.actor.0.weight" in state) == name.startswith("ppo")
+
+
+@pytest.mark.parametrize("name", ["ppo-nerf", "ppo-nerf-paper", "ngp-occ", "ngp-prop", "ngp-uniform"])
+def test_tensors_are_named_as_the_bundle_models_state_dict(name):
+    """The manifest's model config builds a model whose state_dict names every tensor of the bundle (the
+    critic and a grid the model does not keep are the only differences), with the same shapes."""
+    from ppo_nerf.configs import RunConfig, config_from_dict, config_to_dict, preset
+    from ppo_nerf.pipeline import build_model
+    from ppo_nerf.web.model_state import LEFT_OUT, bundle_config, bundle_grid, bundle_state
+
+    cfg = preset(name)
+    cfg.model.ngp.grid.log2_hashmap_size = 12
+    cfg.model.ngp.appearance_dim, cfg.model.ngp.appearance_images = 4, 3  # folded away in the bundle
+    model = build_model(cfg, torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    grid = bundle_grid(model)
+    state = bundle_state(model, grid)
+    bundled = config_from_dict(type(cfg.model), json.loads(json.dumps(config_to_dict(bundle_config(model, grid)))))
+    rebuilt = build_model(RunConfig(model=bundled), torch.tensor([[-1.0] * 3, [1.0] * 3])).state_dict()
+    kept = {k for k in rebuilt if not k.startswith(LEFT_OUT)}
+    assert kept - set(state) <= {"grid.occs"}  # the opacities default to the bits
+    assert set(state) - kept <= {k for k in state if k.startswith("grid.")} and (rebuilt.keys() >= state.keys()
+                                                                                  or model.grid is None)
+    for k in kept & set(state):
+        assert rebuilt[k].shape == state[k].shape, k
+    assert bundled.ngp.appearance_dim == 0 and bundled.ngp.precision == "fp32"
 
 
 # ----------------------------------------------------------------------------- found by tests/test_fuzz.py
@@ -336,19 +365,22 @@ def _set_in(path: str, value):
 
 
 @pytest.mark.parametrize("edit, words", [
-    (_set_in("tensors/policy.0.bias/shape", [10 ** 30]), "runs past the end"),  # was OverflowError (np.frombuffer)
-    (_set_in("tensors/policy.0.bias/dtype", "object"), "is not a dtype"),
-    (_set_in("tensors/policy.0.bias/offset", 10 ** 9), "runs past the end of the file"),
+    (_set_in("tensors/agent.actor.0.bias/shape", [10 ** 30]), "runs past the end"),  # was OverflowError (np.frombuffer)
+    (_set_in("tensors/agent.actor.0.bias/dtype", "object"), "is not a dtype"),
+    (_set_in("tensors/agent.actor.0.bias/offset", 10 ** 9), "runs past the end of the file"),
     (_set_in("tensors", []), "'tensors' is not a JSON object"),  # was AttributeError: 'list' has no 'items'
-    (_set_in("tensors/policy.0.bias/shape", [1]), "the manifest's sizes make [128]"),  # was broadcast to 128 biases
+    (_set_in("tensors/agent.actor.0.bias/shape", [1]), "is [1], a model of the manifest's config has [128]"),
     # the builders' own errors named no file
-    (_set_in("field/density_mlp", ["field.density_mlp.0"]), "manifest.json: the manifest lists 1 layers"),
-    (_set_in("field/grid/n_levels", 10 ** 7), "n_levels 10000000 does not fit the table"),  # was a 10^7-level layout
-    (_set_in("sampler/ppo/hidden_layers", 10 ** 6), "hidden_layers 1000000 does not match"),  # was 10^6 layers built
+    (_set_in("model/ngp/hidden_dim", 32), "manifest.json: tensor 'field.density_mlp.0.weight' is [64, 32], a model"),
+    (_set_in("model/ngp/grid/n_levels", 10 ** 7), "n_levels 10000000 does not fit the table"),  # was a 10^7-level layout
+    (_set_in("model/sampler/ppo/hidden_layers", 10 ** 6), "hidden_layers 1000000 does not match"),  # was 10^6 layers
     # 2^33 cells (34 GB of opacities, 8.6 GB of bits) were allocated before the sizes were compared
-    (_set_in("sampler/occupancy/resolution", 2 ** 11), "is [32768], the manifest's sizes make [8589934592]"),
-], ids=["huge shape", "object dtype", "offset past the end", "tensors a list", "broadcast bias", "layer count",
-        "many levels", "many layers", "huge grid"])
+    (_set_in("model/sampler/ppo/occupancy/resolution", 2 ** 11), "tensor 'grid.binary' is [32768], a model of the manifest's config has [8589934592]"),
+    (_set_in("model/sampler/kind", "magic"), "model: not a model config this version reads"),
+    (_set_in("tensors/grid.binary/storage/count", 10 ** 12), "bits do not fit its"),
+    (_set_in("tensors/field.density_mlp.0.weight/storage", {"scheme": "bits", "count": 1}), "bits do not fit its"),
+], ids=["huge shape", "object dtype", "offset past the end", "tensors a list", "broadcast bias", "layer width",
+        "many levels", "many layers", "huge grid", "config type", "bit count", "storage of a float"])
 def test_bundle_errors_found_by_fuzzing(bundle, tmp_path, edit, words):
     msg = _bundle_error(_edited(bundle, tmp_path, edit), "ppo")
     assert words in msg, msg

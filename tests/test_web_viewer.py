@@ -187,7 +187,7 @@ def test_loader_decodes_like_pytorch(bundle, server, browser):
     """loader.js turns the int8 table into the very float16 bits web.bundle gives PyTorch (and the MLPs too)."""
     m = read_manifest(bundle)
     tensors = decode_tensors(m, read_tensors(bundle, m))
-    names = ["field.encoding.params", "field.color_mlp.0.weight", "policy.0.weight"]
+    names = ["field.encoding.params", "field.color_mlp.0.weight", "agent.actor.0.weight"]
     want = {n: hashlib.sha256(np.ascontiguousarray(tensors[n]).tobytes()).hexdigest() for n in names}
     page = browser.new_page()
     try:
@@ -264,7 +264,7 @@ def test_v1_bundle_is_reported(bundle, browser, tmp_path):
         (b / "manifest.json").write_text(json.dumps(m))
 
     assert_broken_copy_reported(bundle, browser, tmp_path, make_v1,
-                                r"manifest.json: a ppo-nerf-web bundle of format version 1, this viewer reads v2: "
+                                r"manifest.json: a ppo-nerf-web bundle of format version 1, this viewer reads v3: "
                                 r"re-export it with ppo-nerf export")
 
 

@@ -1,9 +1,10 @@
 """Read a web bundle back into the project's PyTorch renderer (the reference the viewer must match).
 
-``load_bundle(path, mode)`` rebuilds an ``NGPModel`` from manifest.json + weights.bin: the float16
-weights (int8 ones decoded to float16 by ``web.quantize.dequantize``, the rule loader.js follows), the
-uint8 grid opacities and the occupancy bitfield, exactly as the viewer uploads them,
-with the sampler of the requested mode and the bundle's early termination. Rendering that model
+``load_bundle(path, mode)`` rebuilds an ``NGPModel`` from manifest.json + weights.bin: the manifest's
+``model`` config through ``pipeline.build_model``, with the sampler of the requested mode and the
+bundle's early termination, then the tensors by their state_dict names: the float16 weights (int8
+ones decoded to float16 by ``web.quantize.dequantize``, the rule loader.js follows), the uint8 grid
+opacities and the occupancy bitfield, exactly as the viewer uploads them. Rendering that model
 with ``eval.render.render_view`` is what the browser's frame is compared against.
 """
 
@@ -18,18 +19,14 @@ from typing import Optional
 import numpy as np
 import torch
 
-from ppo_nerf.encodings.hash_grid import HashGridConfig
+from ppo_nerf import pipeline
+from ppo_nerf.configs import ModelConfig, RunConfig, config_from_dict
 from ppo_nerf.errors import PPONeRFError
-from ppo_nerf.fields.ngp import NGPField, NGPFieldConfig
 from ppo_nerf.models import NGPModel
-from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridConfig, OccupancyGridSampler
-from ppo_nerf.samplers.ppo import PPOSampler
-from ppo_nerf.samplers.ppo_agent import PPOAgent
-from ppo_nerf.samplers.ppo_config import PPOSamplerConfig
-from ppo_nerf.samplers.uniform import UniformSampler, UniformSamplerConfig
-from ppo_nerf.space import FAR_PLANE, SceneSpace
+from ppo_nerf.space import FAR_PLANE
 
 from .export import FORMAT, FORMAT_VERSION
+from .model_state import load_bundle_state, mode_config
 from .quantize import SCHEME, dequantize
 
 TENSOR_DTYPES = ("float16", "float32", "int8", "uint8")
@@ -140,35 +137,28 @@ def decode_tensors(manifest: dict, tensors: dict[str, np.ndarray]) -> dict[str, 
     return out
 
 
-def _f32(a: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(a.astype(np.float32))
-
-
-def _copy(dst: torch.Tensor, src: torch.Tensor, name: str) -> None:
-    """``dst.copy_(src)`` without broadcasting: a tensor of another shape than the manifest's sizes make
-    is a manifest that does not describe weights.bin."""
-    if dst.shape != src.shape:
-        raise BundleError(f"tensor {name!r} is {list(src.shape)}, the manifest's sizes make {list(dst.shape)}")
-    dst.copy_(src)
-
-
-def _load_linear(seq: torch.nn.Sequential, names: list[str], tensors: dict) -> None:
-    linears = [m for m in seq if isinstance(m, torch.nn.Linear)]
-    if len(linears) != len(names):
-        raise BundleError(f"the manifest lists {len(names)} layers, the model has {len(linears)}")
-    for lin, name in zip(linears, names):
-        _copy(lin.weight, _f32(tensors[f"{name}.weight"]), f"{name}.weight")
-        _copy(lin.bias, _f32(tensors[f"{name}.bias"]), f"{name}.bias")
-
-
-def _load_grid(grid: OccupancyGrid, occ: dict, tensors: dict) -> None:
-    n = occ["resolution"] ** 3
-    bits = np.unpackbits(tensors[occ["occupied"]], bitorder="little")[:n].astype(bool)
-    _copy(grid.binary, torch.from_numpy(bits), occ["occupied"])
-    if occ.get("alpha"):
-        _copy(grid.occs, _f32(tensors[occ["alpha"]]) / 255.0, occ["alpha"])
-    else:
-        grid.occs.copy_(torch.from_numpy(bits.astype(np.float32)))
+def model_state(manifest: dict, tensors: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """The decoded tensors (``decode_tensors``) as the bundle model's state: float16 as float32, packed
+    bits as bools, uint8 opacities as x / 255 (a tensor's ``storage``); the q8 scales are no state."""
+    scales = {t["quantization"]["scale"] for t in manifest["tensors"].values() if t.get("quantization")}
+    state = {}
+    for name, a in tensors.items():
+        if name in scales:
+            continue
+        storage = manifest["tensors"][name].get("storage")
+        scheme = storage.get("scheme") if isinstance(storage, dict) else storage
+        if scheme == "bits":
+            count = storage.get("count")
+            if not (_is_count(count) and count <= 8 * a.size and a.dtype == np.uint8):
+                raise BundleError(f"tensor {name}: {count!r} bits do not fit its {a.size} bytes")
+            state[name] = torch.from_numpy(np.unpackbits(a, bitorder="little")[:count].astype(bool))
+        elif scheme == "unit8" and a.dtype == np.uint8:
+            state[name] = torch.from_numpy(a.astype(np.float32)) / 255.0
+        elif scheme is None and a.dtype in (np.float16, np.float32):
+            state[name] = torch.from_numpy(a.astype(np.float32))
+        else:
+            raise BundleError(f"tensor {name}: {a.dtype} with storage {storage!r} is not one this version reads")
+    return state
 
 
 def _unbounded(manifest: dict) -> bool:
@@ -182,54 +172,42 @@ def _unbounded(manifest: dict) -> bool:
     return value
 
 
-def build_field(manifest: dict, tensors: dict, space: SceneSpace) -> NGPField:
-    f = manifest["field"]
-    g = f["grid"]
-    # the layout loops over the levels: their number is bounded by the table's rows (one at least each)
-    if not (_is_count(g["n_levels"]) and g["n_levels"] <= len(tensors[g["table"]])):
-        raise BundleError(f"field.grid.n_levels {g['n_levels']!r} does not fit the table {g['table']!r}")
-    grid_cfg = HashGridConfig(n_levels=g["n_levels"], n_features_per_level=g["n_features_per_level"],
-                              log2_hashmap_size=g["log2_hashmap_size"], base_resolution=g["base_resolution"],
-                              max_resolution=g["max_resolution"])
-    cfg = NGPFieldConfig(grid=grid_cfg, hidden_dim=f["hidden_dim"], geo_feat_dim=f["geo_feat_dim"],
-                         sh_degree=f["sh_degree"], density_bias=f["density_bias"])
-    field = NGPField(cfg, space)
-    with torch.no_grad():
-        _copy(field.encoding.params, _f32(tensors[g["table"]]), g["table"])
-        _load_linear(field.density_mlp, f["density_mlp"], tensors)
-        _load_linear(field.color_mlp, f["color_mlp"], tensors)
-    return field
+def model_config(manifest: dict, state: dict[str, torch.Tensor]) -> ModelConfig:
+    """The manifest's ``model``, checked where building it would loop over a corrupt number."""
+    try:
+        cfg = config_from_dict(ModelConfig, manifest["model"])
+    except (PPONeRFError, TypeError) as e:
+        raise BundleError(f"model: not a model config this version reads ({e})") from None
+    if cfg.field_type != "ngp" or cfg.unbounded != _unbounded(manifest):
+        raise BundleError(f"model: a {cfg.field_type!r} field, unbounded {cfg.unbounded!r}; the scene says "
+                          f"a hash grid, unbounded {_unbounded(manifest)}")
+    table = state.get("field.encoding.params")
+    # the layout loops over the levels, the agent's builder over its layers: both bounded by the tensors
+    if table is None or not (_is_count(cfg.ngp.grid.n_levels) and cfg.ngp.grid.n_levels <= len(table)):
+        raise BundleError(f"model.ngp.grid.n_levels {cfg.ngp.grid.n_levels!r} does not fit the table "
+                          f"'field.encoding.params'")
+    layers = len([k for k in state if k.startswith("agent.actor.") and k.endswith(".weight")])
+    if cfg.sampler.kind == "ppo" and not (_is_count(cfg.sampler.ppo.hidden_layers) and cfg.sampler.ppo.hidden_layers < layers):
+        raise BundleError(f"model.sampler.ppo.hidden_layers {cfg.sampler.ppo.hidden_layers!r} does not match "
+                          f"the actor's {layers} layers")
+    return cfg
 
 
-def build_model(manifest: dict, tensors: dict, mode: str) -> NGPModel:
-    """The bundle's field with the sampler of ``mode``, over the bundle's scene box."""
+def build_model(manifest: dict, state: dict[str, torch.Tensor], mode: str) -> NGPModel:
+    """The bundle's model with the sampler of ``mode`` and the bundle's early termination, over its
+    scene box: ``pipeline.build_model`` of the manifest's config, then its tensors by name."""
     s = manifest["sampler"]
     if mode not in s["modes"]:
         raise BundleError(f"sampler {mode!r} is not in this bundle (it has {', '.join(s['modes'])})")
+    cfg = mode_config(model_config(manifest, state), mode, s["early_termination"])
     # on the CPU even in the meta dry run: the space gives plain numbers (step sizes, the half-size)
-    space = SceneSpace(torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32, device="cpu"), _unbounded(manifest))
-    field = build_field(manifest, tensors, space)
-    n_bins, et = s["n_bins"], s["early_termination"]
-    if mode == "uniform":
-        return NGPModel(space, field, UniformSampler(UniformSamplerConfig(n_bins=n_bins, stratified=False)))
-    occ = s["occupancy"]
-    occ_cfg = OccupancyGridConfig(resolution=occ["resolution"], n_bins=n_bins, early_termination=et)
-    grid = OccupancyGrid(occ_cfg, space)
-    with torch.no_grad():
-        _load_grid(grid, occ, tensors)
-        if mode == "occupancy":
-            return NGPModel(space, field, OccupancyGridSampler(occ_cfg, grid), grid=grid)
-        p = s["ppo"]
-        if not (_is_count(p["hidden_layers"]) and p["hidden_layers"] < len(p["policy"])):  # mlp() loops over them
-            raise BundleError(f"sampler.ppo.hidden_layers {p['hidden_layers']!r} does not match the policy's "
-                              f"{len(p['policy'])} layers")
-        cfg = PPOSamplerConfig(n_bins=n_bins, pos_freqs=p["pos_freqs"], dir_freqs=p["dir_freqs"],
-                               occupancy_state=p["occupancy_state"], occupancy_gate=p["occupancy_gate"],
-                               hidden_dim=p["hidden_dim"], hidden_layers=p["hidden_layers"], threshold=p["threshold"],
-                               early_termination=et, occupancy=occ_cfg)
-        agent = PPOAgent(cfg, space)
-        _load_linear(agent.actor, p["policy"], tensors)
-    return NGPModel(space, field, PPOSampler(cfg, agent, grid), grid=grid, agent=agent)
+    aabb = torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32, device="cpu")
+    model = pipeline.build_model(RunConfig(model=cfg), aabb)
+    try:
+        load_bundle_state(model, state)
+    except PPONeRFError as e:
+        raise BundleError(str(e)) from None
+    return model
 
 
 def load_bundle(bundle: Path, mode: Optional[str] = None, device: torch.device = torch.device("cpu"),
@@ -244,11 +222,12 @@ def load_bundle(bundle: Path, mode: Optional[str] = None, device: torch.device =
         tensors = decode_tensors(manifest, read_tensors(bundle, manifest, verify))  # its own errors name weights.bin
         mode = mode or manifest["sampler"]["kind"]
         try:
+            state = model_state(manifest, tensors)
             # A dry run on the meta device first: every size the manifest gives is checked against the
-            # tensors (_copy) before memory is allocated, so a corrupt manifest cannot ask for terabytes.
+            # tensors (load_bundle_state) before memory is allocated, so a corrupt manifest cannot ask for terabytes.
             with torch.device("meta"):
-                build_model(manifest, tensors, mode)
-            model = build_model(manifest, tensors, mode)
+                build_model(manifest, state, mode)
+            model = build_model(manifest, state, mode)
         except BundleError as e:  # the builders' (a layer count, a mode not in the bundle) name no file
             raise BundleError(f"{where}: {e}") from None
     except BundleError:

@@ -1,15 +1,17 @@
 """`ppo-nerf export`: a trained run -> a self-contained web bundle any static host can serve.
 
 BUNDLE/
-  manifest.json   format version, scene box, background, default camera, field and sampler
-                  hyperparameters, every tensor's dtype/shape/byte offset, SHA-256 of weights.bin
+  manifest.json   format version, scene box, background, default camera, ``model`` (the bundle
+                  model's config), what the viewer's shaders read (``field``, ``sampler``), every
+                  tensor's dtype/shape/byte offset under its state_dict name, SHA-256 of weights.bin
   weights.bin     the tensors back to back: the hash table as int8 with per-level scales (``--precision
                   q8``, the default; web/quantize.py) or float16 (``f16``), float16 MLP and policy
                   weights, the uint8 occupancy bitfield and opacities
   index.html, *.js, style.css   the WebGL2 viewer (plain ES modules, no build step)
 
-Tensors keep PyTorch's layout (a Linear's weight is (out, in)); the viewer repacks them for its
-shaders. The PyTorch side reads the same file back with ``ppo_nerf.web.bundle.load_bundle``.
+Tensors keep PyTorch's names and layout (a Linear's weight is (out, in)); the viewer repacks them for
+its shaders. The PyTorch side reads the same file back with ``ppo_nerf.web.bundle.load_bundle``:
+``pipeline.build_model`` of ``model``, then the tensors by name (web/model_state.py).
 """
 
 from __future__ import annotations
@@ -30,18 +32,20 @@ from ppo_nerf.encodings.hash_grid_reference import PRIMES
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.files import atomic_write_bytes
-from ppo_nerf.models import NGPModel
+from ppo_nerf.configs import ModelConfig, config_to_dict
+from ppo_nerf.models import NGPModel, ProposalModel
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.samplers.occupancy import OccupancyGrid, OccupancyGridSampler, distill_grid
-from ppo_nerf.samplers.ppo import PPOSampler
-from ppo_nerf.samplers.proposal import ProposalSampler
+from ppo_nerf.samplers.occupancy import OccupancyGrid
 from ppo_nerf.space import FAR_PLANE
+
+from .model_state import bins_of, bundle_config, bundle_grid, bundle_state, modes_of
 
 from .quantize import DECODE, SCHEME, level_scales, quantize
 
 FORMAT = "ppo-nerf-web"
-FORMAT_VERSION = 2
-"""2: int8 tensors with scales (``quantization`` in a tensor's entry), no local path unless asked for."""
+FORMAT_VERSION = 3
+"""2: int8 tensors with scales (``quantization`` in a tensor's entry), no local path unless asked for;
+3: ``model``, the bundle model's config, and tensors under its state_dict names (web/model_state.py)."""
 PRECISIONS = ("q8", "f16")
 """q8: int8 hash table with one scale per level (stored per block of rows), float16 MLPs and policy;
 f16: every weight float16 (what the exactness tests compare)."""
@@ -110,17 +114,6 @@ class _Writer:
         return b"".join(self.chunks)
 
 
-def _linear_layers(seq: torch.nn.Sequential, prefix: str, w: _Writer) -> list[str]:
-    names = []
-    for i, mod in enumerate(seq):
-        if isinstance(mod, torch.nn.Linear):
-            name = f"{prefix}.{i}"
-            w.add_f16(f"{name}.weight", mod.weight)  # (out, in)
-            w.add_f16(f"{name}.bias", mod.bias)  # (out,)
-            names.append(name)
-    return names
-
-
 def pack_bits(binary: torch.Tensor) -> np.ndarray:
     """Bool (n,) -> uint8 (ceil(n/8),); cell c is bit (c & 7) of byte (c >> 3), little-endian."""
     return np.packbits(binary.detach().cpu().numpy().astype(np.uint8), bitorder="little")
@@ -131,87 +124,87 @@ def quantize_unit(x: torch.Tensor) -> np.ndarray:
     return torch.round(x.detach().cpu().float().clamp(0.0, 1.0) * 255.0).to(torch.uint8).numpy()
 
 
-def _grid_entry(grid: OccupancyGrid, w: _Writer, with_alpha: bool) -> dict:
-    w.add("grid.occupied", pack_bits(grid.binary))
-    if with_alpha:
-        w.add("grid.alpha", quantize_unit(grid.occs))
-    return {"resolution": grid.cfg.resolution, "index": "(i * r + j) * r + k, i along x, k along z",
-            "occupied": "grid.occupied", "alpha": "grid.alpha" if with_alpha else None,
+BITS = {"scheme": "bits", "decode": "value c is bit (c & 7) of byte (c >> 3), little-endian"}
+"""``storage`` of a bool tensor: packed 8 to a byte (``count`` values)."""
+UNIT8 = {"scheme": "unit8", "decode": "x / 255"}
+"""``storage`` of a tensor of values in [0, 1] (the grid's opacities): uint8 round(x * 255)."""
+
+
+def write_state(state: dict[str, torch.Tensor], layout, precision: str) -> _Writer:
+    """The bundle model's state (web/model_state.py) as weights.bin, each tensor under its state_dict
+    name: the hash table q8 or float16, bools packed to bits, opacities as uint8, the rest float16."""
+    w = _Writer()
+    for name, t in state.items():
+        if name == "field.encoding.params" and precision == "q8":  # (n_rows, F)
+            table = t.cpu().float().numpy()
+            w.add_q8(name, table, level_scales(table, layout.offsets, layout.sizes, HASH_BLOCK_ROWS), HASH_BLOCK_ROWS)
+        elif t.dtype == torch.bool:
+            w.add(name, pack_bits(t), storage={**BITS, "count": t.numel()})
+        elif name == "grid.occs":
+            w.add(name, quantize_unit(t), storage=UNIT8)
+        else:
+            w.add_f16(name, t)
+    return w
+
+
+def _linear_names(state: dict, prefix: str) -> list[str]:
+    """The Linear layers under ``prefix`` (each has ``.weight`` (out, in) and ``.bias``), in order."""
+    return [k[: -len(".weight")] for k in state if k.startswith(prefix + ".") and k.endswith(".weight")]
+
+
+def _grid_entry(grid_cfg, grid: OccupancyGrid, state: dict) -> dict:
+    return {"resolution": grid_cfg.resolution, "index": "(i * r + j) * r + k, i along x, k along z",
+            "occupied": "grid.binary", "alpha": "grid.occs" if "grid.occs" in state else None,
             "occupied_fraction": float(grid.binary.float().mean())}
 
 
-def build_bundle_tensors(model: NGPModel, early_termination: float,
-                         precision: str = DEFAULT_PRECISION) -> tuple[dict, dict, _Writer]:
-    """The manifest's `field` and `sampler` sections and the tensors they name."""
-    _check_precision(precision)
-    field = model.field
-    fc = field.cfg
-    lay = field.encoding.layout
-    w = _Writer()
-    if precision == "q8":  # (n_rows, F)
-        table = field.encoding_table().cpu().float().numpy()
-        w.add_q8("field.encoding.params", table, level_scales(table, lay.offsets, lay.sizes, HASH_BLOCK_ROWS),
-                 HASH_BLOCK_ROWS)
-    else:
-        w.add_f16("field.encoding.params", field.encoding_table())
-    density = _linear_layers(field.density_mlp, "field.density_mlp", w)
-    # the viewer renders held-out views: the mean appearance code folded into the first bias, so the
-    # bundle's colour MLP is the plain [SH, geo] one (the field's own where it has no embedding)
-    color = _linear_layers(field.color_mlp_folded(), "field.color_mlp", w)
-    field_section = {
+def field_section(cfg: ModelConfig, layout, state: dict) -> dict:
+    """What the viewer's field shader reads: the hash grid's layout and the MLPs' tensor names, with the
+    settings it compiles in (copied from ``cfg.ngp``, which PyTorch reads)."""
+    fc = cfg.ngp
+    return {
         "type": "ngp",
         "grid": {**{k: v for k, v in asdict(fc.grid).items() if k not in ("backend", "init_scale")},
-                 "resolutions": list(lay.resolutions), "offsets": list(lay.offsets), "sizes": list(lay.sizes),
-                 "dense": list(lay.dense), "n_rows": lay.n_rows, "hashmap_size": lay.hashmap_size,
+                 "resolutions": list(layout.resolutions), "offsets": list(layout.offsets), "sizes": list(layout.sizes),
+                 "dense": list(layout.dense), "n_rows": layout.n_rows, "hashmap_size": layout.hashmap_size,
                  "primes": list(PRIMES), "table": "field.encoding.params",
                  "convention": "pos = x * N_l, corner = min(floor(pos), N_l - 1); dense levels index "
                                "x + y (N+1) + z (N+1)^2, hashed levels (x*p0 ^ y*p1 ^ z*p2) & (T-1)"},
         "hidden_dim": fc.hidden_dim, "geo_feat_dim": fc.geo_feat_dim, "sh_degree": fc.sh_degree,
         "density_bias": fc.density_bias, "density_activation": "exp(min(h0 + density_bias, 15))",
         "color_input": "[SH(direction) (degree^2), geo features (h1..)]", "color_activation": "sigmoid",
-        "hidden_activation": "relu", "density_mlp": density, "color_mlp": color,
+        "hidden_activation": "relu", "density_mlp": _linear_names(state, "field.density_mlp"),
+        "color_mlp": _linear_names(state, "field.color_mlp"),
     }
-    sampler = model.sampler
-    n_bins = getattr(sampler.cfg, "n_bins", 192)
+
+
+def sampler_section(cfg: ModelConfig, model: NGPModel, grid: Optional[OccupancyGrid], state: dict,
+                    early_termination: float) -> dict:
+    """What the viewer's marching and policy passes read, from the bundle model's config."""
+    kind = cfg.sampler.kind
     bins = ("equal steps of the contracted layout (scene.bins)" if model.space.unbounded
             else "uniform over the ray's segment inside the box")
-    sampler_section: dict = {"n_bins": n_bins, "bins": f"{bins}, midpoint evaluation",
-                             "early_termination": early_termination}
-    if isinstance(sampler, PPOSampler):
-        c = sampler.cfg
-        sampler_section["kind"] = "ppo"
-        # a grid the agent never read (the paper's state, no gate) is no occupancy grid to compare with;
-        # the bundle carries an all-occupied one, as the viewer's policy pass reads a grid
-        sampler_section["modes"] = ["ppo", "occupancy", "uniform"] if c.uses_grid else ["ppo", "uniform"]
-        grid = model.grid if model.grid is not None else OccupancyGrid(c.occupancy, model.space)
-        sampler_section["occupancy"] = _grid_entry(grid, w, with_alpha=c.occupancy_state == "alpha")
-        sampler_section["ppo"] = {
+    section: dict = {"kind": kind, "modes": modes_of(cfg), "n_bins": bins_of(cfg),
+                     "bins": f"{bins}, midpoint evaluation", "early_termination": early_termination}
+    if kind == "ppo":
+        c = cfg.sampler.ppo
+        section["occupancy"] = _grid_entry(c.occupancy, grid, state)
+        section["ppo"] = {
             "pos_freqs": c.pos_freqs, "dir_freqs": c.dir_freqs, "occupancy_state": c.occupancy_state,
             "occupancy_gate": c.occupancy_gate, "threshold": c.threshold, "hidden_dim": c.hidden_dim,
             "hidden_layers": c.hidden_layers, "state_dim": model.agent.state_dim,
-            "policy": _linear_layers(model.agent.actor, "policy", w),
+            "policy": _linear_names(state, "agent.actor"),
             "state": "[Fourier((origin - centre) / half_extent, pos_freqs), Fourier(direction, dir_freqs), "
                      "grid alpha or bits at the n_bins midpoints]; Fourier(x, L) = [x, sin(2^k pi x), "
                      "cos(2^k pi x) for k < L]",
             "centre": model.space.centre.tolist(),
             "half_extent": float(model.space.half),
         }
-    elif isinstance(sampler, OccupancyGridSampler):
-        sampler_section["kind"] = "occupancy"
-        sampler_section["modes"] = ["occupancy", "uniform"]
-        sampler_section["occupancy"] = _grid_entry(model.grid, w, with_alpha=False)
-    elif isinstance(sampler, ProposalSampler):
-        # The viewer has no proposal networks: the field's own density, distilled into an occupancy
-        # grid, skips the empty space instead (docs/web.md).
-        sampler_section["kind"] = "occupancy"
-        sampler_section["modes"] = ["occupancy", "uniform"]
-        grid = distill_grid(model.density_fn, model.space)
-        sampler_section["occupancy"] = {**_grid_entry(grid, w, with_alpha=False),
-                                        "distilled": "from the field's density at export (trained with proposal networks)"}
-    else:
-        sampler_section["kind"] = "uniform"
-        sampler_section["modes"] = ["uniform"]
-    return field_section, sampler_section, w
+    elif kind == "occupancy":
+        section["occupancy"] = _grid_entry(cfg.sampler.occupancy, grid, state)
+        if isinstance(model, ProposalModel):
+            section["occupancy"]["distilled"] = "from the field's density at export (trained with proposal networks)"
+    return section
 
 
 def _scene_section(model: NGPModel, background) -> dict:
@@ -248,7 +241,7 @@ PARTS = ("hash_table", "mlps", "policy", "occupancy")
 def tensor_part(name: str) -> str:
     """Which of ``PARTS`` a tensor belongs to (a scale goes with the tensor it scales)."""
     return ("hash_table" if name.startswith("field.encoding.params") else "mlps" if name.startswith("field.")
-            else "policy" if name.startswith("policy.") else "occupancy")
+            else "policy" if name.startswith("agent.") else "occupancy")
 
 
 def _group_bytes(tensors: dict) -> dict:
@@ -301,14 +294,20 @@ def export_model(model: NGPModel, info: dict, background, output: Path, step: in
     _check_output(output)
     output.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
-        field_section, sampler_section, writer = build_bundle_tensors(model, early_termination, precision)
+        grid = bundle_grid(model)
+        cfg = bundle_config(model, grid)
+        state = bundle_state(model, grid)
+        layout = model.field.encoding.layout
+        writer = write_state(state, layout, precision)
+        field, sampler = field_section(cfg, layout, state), sampler_section(cfg, model, grid, state, early_termination)
     blob = writer.blob()
     digest = hashlib.sha256(blob).hexdigest()
     manifest = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "created_by": f"ppo-nerf {__version__}",
         "precision": precision, "source": {**source, "step": int(step)}, "live": bool(live),
         "scene": _scene_section(model, background),
-        "camera": _camera_section(info, model.space.centre.tolist()), "field": field_section, "sampler": sampler_section,
+        "camera": _camera_section(info, model.space.centre.tolist()), "model": config_to_dict(cfg),
+        "field": field, "sampler": sampler,
         "tensors": writer.tensors,
         "weights": {"file": "weights.bin", "bytes": len(blob), "sha256": digest},
     }
@@ -319,7 +318,7 @@ def export_model(model: NGPModel, info: dict, background, output: Path, step: in
     total = sum(p.stat().st_size for p in output.iterdir() if p.is_file() and not p.name.startswith("."))
     return ExportSummary(bundle=str(output), total_bytes=total, weights_bytes=len(blob),
                          weights_gzip_bytes=len(gzip.compress(blob, 6)) if not live else -1,
-                         parts=_group_bytes(writer.tensors), modes=sampler_section["modes"], step=int(step),
+                         parts=_group_bytes(writer.tensors), modes=sampler["modes"], step=int(step),
                          precision=precision)
 
 

@@ -4,7 +4,7 @@
 import { ViewerError } from "./gl.js";
 
 export const FORMAT = "ppo-nerf-web";
-export const FORMAT_VERSION = 2;
+export const FORMAT_VERSION = 3;
 export const QUANT_SCHEME = "int8-block";
 
 export async function fetchManifest(base = "") {
