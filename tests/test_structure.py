@@ -9,6 +9,9 @@ The rules a test can hold, next to test_layers.py's rules about imports:
    hold that same object and register no box of their own.
 5. One home for the volume-rendering maths: alpha from density, transmittance and early termination
    are written in ``rendering.py`` only, and the bin helpers in ``samplers/bins.py`` only.
+6. A neural bundle is keyed by the model's own names: its reader builds the model from the manifest's
+   config through ``pipeline.build_model`` and loads the tensors by their ``state_dict`` names; no
+   component config is built by hand in web/ (test_web_export.py holds the names).
 8. Product and scaffolding apart (docs/architecture.md, "Product and scaffolding"): nothing under src/
    imports Playwright, the shipped viewer carries no benchmark hook, the exit codes' numbers are written
    in ``exit_codes.py`` only, and no function in src/ is over 80 lines.
@@ -216,3 +219,13 @@ def test_every_choice_is_a_literal_checked_at_construction():
                       (NGPFieldConfig, "mlp_backend"), (HashGridConfig, "backend")]:
         with pytest.raises(PPONeRFError, match=f"{cls.__name__}.{name}: unknown 'bogus'; choose one of"):
             cls(**{name: "bogus"})
+
+
+def test_the_bundle_reader_builds_no_component_config_by_hand():
+    """web/'s neural-bundle code reaches the model through ``pipeline.build_model`` of a ``ModelConfig``;
+    no field, grid or agent config is spelled out field by field (a new setting would need an edit)."""
+    hand_built = re.compile(r"\b(NGPFieldConfig|HashGridConfig|OccupancyGridConfig|PPOSamplerConfig|NGPField|PPOAgent)\(")
+    for name in ("bundle.py", "export.py", "model_state.py"):
+        text = (ROOT / "web" / name).read_text()
+        assert not hand_built.findall(text), f"web/{name}: {hand_built.findall(text)}"
+    assert "pipeline.build_model(" in (ROOT / "web" / "bundle.py").read_text()
