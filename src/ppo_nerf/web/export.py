@@ -28,18 +28,17 @@ import numpy as np
 import torch
 
 from ppo_nerf import __version__
+from ppo_nerf.configs import ModelConfig, config_to_dict
 from ppo_nerf.encodings.hash_grid_reference import PRIMES
 from ppo_nerf.errors import PPONeRFError
 from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.files import atomic_write_bytes
-from ppo_nerf.configs import ModelConfig, config_to_dict
 from ppo_nerf.models import NGPModel, ProposalModel
 from ppo_nerf.pipeline import load_run
 from ppo_nerf.samplers.occupancy import OccupancyGrid
 from ppo_nerf.space import FAR_PLANE
 
 from .model_state import bins_of, bundle_config, bundle_grid, bundle_state, modes_of
-
 from .quantize import DECODE, SCHEME, level_scales, quantize
 
 FORMAT = "ppo-nerf-web"
