@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The browser benchmark on a machine with a GPU: Chromium with hardware ANGLE (EGL, else Vulkan), headless,
 # the same measurements and JSON as on SwiftShader (benchmarks/browser_frame_time.py), never mixed with them.
+# Given a run, both kinds of bundle in the same rounds: the neural one and the baked one (--with-baked).
 #
 #   benchmarks/gpu_browser_protocol.sh RUN_OR_BUNDLE [OUT_DIR]
 #
@@ -14,7 +15,7 @@ SRC=${1:?usage: benchmarks/gpu_browser_protocol.sh RUN_OR_BUNDLE [OUT_DIR]}
 OUT=${2:-docs/results}
 PY=${PYTHON:-python}
 mkdir -p "$OUT"
-if [ -f "$SRC/manifest.json" ]; then FROM=(--bundle "$SRC"); else FROM=(--run "$SRC"); fi
+if [ -f "$SRC/manifest.json" ]; then FROM=(--bundle "$SRC"); else FROM=(--run "$SRC" --with-baked); fi
 
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader 2>/dev/null \
     || lspci 2>/dev/null | grep -iE "vga|3d" || echo "unknown GPU"; } | tee "$OUT/gpu.txt"
