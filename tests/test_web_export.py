@@ -327,8 +327,8 @@ def test_tensors_are_named_as_the_bundle_models_state_dict(name):
     rebuilt = build_model(RunConfig(model=bundled), torch.tensor([[-1.0] * 3, [1.0] * 3])).state_dict()
     kept = {k for k in rebuilt if not k.startswith(LEFT_OUT)}
     assert kept - set(state) <= {"grid.occs"}  # the opacities default to the bits
-    assert set(state) - kept <= {k for k in state if k.startswith("grid.")} and (rebuilt.keys() >= state.keys()
-                                                                                  or model.grid is None)
+    # only the all-occupied grid of an agent that reads none (ppo-nerf-paper) is the viewer's alone
+    assert set(state) - kept == ({"grid.binary"} if name == "ppo-nerf-paper" else set())
     for k in kept & set(state):
         assert rebuilt[k].shape == state[k].shape, k
     assert bundled.ngp.appearance_dim == 0 and bundled.ngp.precision == "fp32"

@@ -151,8 +151,8 @@ def _linear_names(state: dict, prefix: str) -> list[str]:
     return [k[: -len(".weight")] for k in state if k.startswith(prefix + ".") and k.endswith(".weight")]
 
 
-def _grid_entry(grid_cfg, grid: OccupancyGrid, state: dict) -> dict:
-    return {"resolution": grid_cfg.resolution, "index": "(i * r + j) * r + k, i along x, k along z",
+def _grid_entry(grid: OccupancyGrid, state: dict) -> dict:
+    return {"resolution": grid.cfg.resolution, "index": "(i * r + j) * r + k, i along x, k along z",
             "occupied": "grid.binary", "alpha": "grid.occs" if "grid.occs" in state else None,
             "occupied_fraction": float(grid.binary.float().mean())}
 
@@ -187,7 +187,7 @@ def sampler_section(cfg: ModelConfig, model: NGPModel, grid: Optional[OccupancyG
                      "bins": f"{bins}, midpoint evaluation", "early_termination": early_termination}
     if kind == "ppo":
         c = cfg.sampler.ppo
-        section["occupancy"] = _grid_entry(c.occupancy, grid, state)
+        section["occupancy"] = _grid_entry(grid, state)
         section["ppo"] = {
             "pos_freqs": c.pos_freqs, "dir_freqs": c.dir_freqs, "occupancy_state": c.occupancy_state,
             "occupancy_gate": c.occupancy_gate, "threshold": c.threshold, "hidden_dim": c.hidden_dim,
@@ -200,7 +200,7 @@ def sampler_section(cfg: ModelConfig, model: NGPModel, grid: Optional[OccupancyG
             "half_extent": float(model.space.half),
         }
     elif kind == "occupancy":
-        section["occupancy"] = _grid_entry(cfg.sampler.occupancy, grid, state)
+        section["occupancy"] = _grid_entry(grid, state)
         if isinstance(model, ProposalModel):
             section["occupancy"]["distilled"] = "from the field's density at export (trained with proposal networks)"
     return section
