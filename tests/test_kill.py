@@ -9,6 +9,7 @@ PPO_NERF_KILL_SOAK=N adds N more random kills (a longer soak; off in the suite).
 import json
 import os
 import random
+import signal
 import subprocess
 import sys
 import time
@@ -74,6 +75,23 @@ def _kill_and_check(proc, run: Path, seen: int, start: float) -> tuple[int, floa
     return step, elapsed
 
 
+def _stop_inside_a_write(proc, run: Path, stale: set, rng: random.Random) -> Path:
+    """Waits for a checkpoint write, lets it run a random part of its held pause, then stops the process
+    (SIGSTOP) and returns the write's temporary if it is still unfinished: the kill that follows lands
+    inside the write even where this test process wakes late on a loaded machine. A write that
+    finished meanwhile is let go (SIGCONT), and the next one is tried."""
+    for _ in range(10):
+        _wait(proc, "a checkpoint write", lambda: set(unfinished_writes(run)) - stale)
+        time.sleep(rng.uniform(0.0, PAUSE / 2))
+        proc.send_signal(signal.SIGSTOP)
+        cut = set(unfinished_writes(run)) - stale
+        if cut:
+            (path,) = cut
+            return path
+        proc.send_signal(signal.SIGCONT)
+    raise AssertionError("no checkpoint write was caught unfinished in 10 tries")
+
+
 def test_sigkill_at_random_moments_loses_at_most_one_interval(tiny_scene, tmp_path, small_config):
     rng = random.Random(SEED)
     run = tmp_path / "run"
@@ -90,9 +108,7 @@ def test_sigkill_at_random_moments_loses_at_most_one_interval(tiny_scene, tmp_pa
         try:
             _wait(proc, "training", lambda: any("loss" in r for r in _log(run)[seen:]))
             if when == "during a write":
-                _wait(proc, "a checkpoint write", lambda: set(unfinished_writes(run)) - stale)
-                time.sleep(rng.uniform(0.0, PAUSE / 2))
-                (cut_write,) = set(unfinished_writes(run)) - stale
+                cut_write = _stop_inside_a_write(proc, run, stale, rng)
             else:
                 time.sleep(rng.uniform(0.1, 0.5) if i == 0 else rng.uniform(0.3, 2.5))
             assert proc.poll() is None, "the run ended before its kill"
