@@ -30,8 +30,8 @@ from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import render_view
 from ppo_nerf.eval.scene_info import read_scene_info
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.web.bake import FACING_FLOOR, view_directions
-from ppo_nerf.web.baked_bundle import _training_cameras
+from ppo_nerf.web.bake import FACING_FLOOR, fit_colour, view_directions
+from ppo_nerf.web.baked_bundle import training_cameras
 
 
 class DiffuseField(torch.nn.Module):
@@ -54,7 +54,7 @@ class DiffuseField(torch.nn.Module):
         _, rgb = self.field(x[:, None, :].expand(-1, dirs.shape[1], -1).reshape(-1, 3), dirs.reshape(-1, 3))
         rgb = rgb.view(len(x), -1, 3)
         if self.colour == "mean":
-            return sigma, (w[..., None] * rgb).sum(1) / w.sum(1, keepdim=True)
+            return sigma, fit_colour(dirs, w, rgb, "diffuse")[0]
         if kw.get("ray_indices") is not None:  # the field's directions are per ray, the samples' by their index
             d = d[kw["ray_indices"]]
         d = F.normalize(d, dim=-1)
@@ -64,13 +64,8 @@ class DiffuseField(torch.nn.Module):
             coeffs = torch.linalg.solve(gram, basis.transpose(1, 2) @ (w[..., None] * rgb))  # (P, 4, 3)
             own = torch.cat([torch.ones_like(d[:, :1]), d], -1)  # (P, 4)
             return sigma, (own[:, None, :] @ coeffs)[:, 0].clamp(0.0, 1.0)
-        # sh1-grey: rgb_v[c] = base[c] + dirs_v . k, unknowns [base (3), k (3)] per point
-        design = torch.cat([torch.eye(3).expand(*dirs.shape[:2], 3, 3),
-                            dirs[:, :, None, :].expand(-1, -1, 3, -1)], -1).flatten(1, 2)  # (P, V*3, 6)
-        wv = w.repeat_interleave(3, 1)[..., None]  # (P, V*3, 1)
-        gram = design.transpose(1, 2) @ (wv * design) + 1e-4 * torch.eye(6)
-        u = torch.linalg.solve(gram, design.transpose(1, 2) @ (wv * rgb.flatten(1, 2)[..., None]))[..., 0]  # (P, 6)
-        return sigma, (u[:, :3] + (d * u[:, 3:]).sum(-1, keepdim=True)).clamp(0.0, 1.0)
+        base, k = fit_colour(dirs, w, rgb, "sh1-grey")  # the baker's own fit
+        return sigma, (base + (d * k).sum(-1, keepdim=True)).clamp(0.0, 1.0)
 
 
 def main() -> None:
@@ -83,7 +78,7 @@ def main() -> None:
     a = p.parse_args()
     cfg, model, step, _ = load_run(a.run, torch.device("cpu"))
     # the cameras the baker uses: scene.json's, or for a run from before they were recorded its dataset's
-    centres = read_scene_info(a.run).get("camera_centres") or _training_cameras(cfg)
+    centres = read_scene_info(a.run).get("camera_centres") or training_cameras(cfg)
     cameras = torch.tensor(centres, dtype=torch.float32)
     data = load_dataset(cfg.data, "test", cfg.downscale)
     bg = torch.tensor(cfg.background, dtype=torch.float32)

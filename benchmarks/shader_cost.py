@@ -59,6 +59,14 @@ index (3), then either compositing (alpha times T, 3 colour, opacity, T: 6) or t
 3 subtract + 3 divide, the lattice index 2: 14), plus the loop's t (1)."""
 
 
-def baked_cost(m: dict, spp: float) -> dict:
-    """Per pixel of a baked bundle at ``spp`` fetches per pixel: one RGBA8UI texel per sample, no MLP."""
-    return {"fetches": spp, "macs": BAKED_RAY_MACS + BAKED_STEP_MACS * spp, "policy_weight_reads": 0}
+BAKED_SHEEN_MACS = 15
+"""Per occupied sample of a bundle with field.sheen: k decoded (3 subtract, 3 divide, 3 multiply), k . d (3)
+and its sum with the colour (3)."""
+
+
+def baked_cost(m: dict, spp: float, hits: float = 0.0) -> dict:
+    """Per pixel of a baked bundle at ``spp`` voxel fetches per pixel, ``hits`` of them in occupied voxels: one
+    RGBA8UI texel per sample, and where the bundle has field.sheen one more per occupied sample; no MLP."""
+    sheen = hits if "sheen" in m["field"] else 0.0
+    return {"fetches": spp + sheen, "macs": BAKED_RAY_MACS + BAKED_STEP_MACS * spp + BAKED_SHEEN_MACS * sheen,
+            "policy_weight_reads": 0}

@@ -10,10 +10,11 @@ from ppo_nerf.cli import main
 from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import render_view, single_camera
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.web.bake import BakeConfig, chebyshev_distance, view_directions, voxel_size
+from ppo_nerf.web.bake import BakeConfig, chebyshev_distance, fit_colour, sheen_codes, sheen_values, view_directions, \
+    voxel_size
 from ppo_nerf.web.baked_bundle import BakedScene, export_baked_run, load_baked
 from ppo_nerf.web.baked_render import march, render_baked
-from ppo_nerf.web.bundle import BundleError, check_bundle, load_bundle, read_manifest
+from ppo_nerf.web.bundle import BundleError, check_bundle, load_bundle, read_manifest, read_tensors
 
 RES = 32
 """Voxels per side of the tests' baked grid (the tiny scene at 32x32 pixels)."""
@@ -26,6 +27,13 @@ def baked(tiny_ppo_run, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def baked_diffuse(tiny_ppo_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("baked_diffuse") / "bundle"
+    export_baked_run(tiny_ppo_run, out, BakeConfig(resolution=RES, colour="diffuse"))
+    return out
+
+
 def test_manifest_and_sizes(baked):
     m = check_bundle(baked)
     assert m["kind"] == "baked" and m["sampler"]["modes"] == ["baked"] and m["field"]["resolution"] == RES
@@ -33,6 +41,8 @@ def test_manifest_and_sizes(baked):
     assert all(1 <= n <= RES for n in dims) and all(a + n <= RES for a, n in zip(m["field"]["first"], dims))
     assert t["baked.voxels"]["shape"] == [*dims, 4] and t["baked.voxels"]["dtype"] == "uint8"
     assert t["baked.voxels"]["nbytes"] == dims[0] * dims[1] * dims[2] * 4 and t["baked.alpha"]["shape"] == [256]
+    assert m["field"]["sheen"] == "baked.sheen" and t["baked.sheen"]["shape"] == [*dims, 4]
+    assert t["baked.sheen"]["dtype"] == "uint8" and m["field"]["sheen_scale"] > 0
     assert (baked / "baked.js").is_file()
     assert "run" not in m["source"] and m["source"]["step"] > 0
 
@@ -58,20 +68,25 @@ def test_the_occupied_box_renders_what_the_whole_lattice_renders(baked):
     whole[a:a + nx, b:b + ny, c:c + nz] = scene.voxels.view(nx, ny, nz, 4).to(torch.uint8)
     occupied = whole[..., 3] > 0
     whole[..., 0] = torch.where(occupied, whole[..., 0], chebyshev_distance(occupied))
-    field = {**m["field"], "dims": [RES] * 3, "box": m["scene"]["aabb"], "voxels": "v", "alpha": "a"}
+    sheen = torch.zeros(RES, RES, RES, 4, dtype=torch.uint8)
+    sheen[a:a + nx, b:b + ny, c:c + nz] = torch.from_numpy(read_tensors(baked, m)["baked.sheen"].copy())
+    field = {**m["field"], "dims": [RES] * 3, "box": m["scene"]["aabb"], "voxels": "v", "alpha": "a", "sheen": "s"}
     sampler = {**m["sampler"], "max_steps": 4 * RES}
     full = BakedScene({**m, "field": field, "sampler": sampler},
-                      {"v": whole.numpy(), "a": scene.alpha.numpy()})
+                      {"v": whole.numpy(), "a": scene.alpha.numpy(), "s": sheen.numpy()})
     cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 32, 32, m["camera"]["fov_x"])
     value = float(psnr(render_baked(scene, cam, 0)["rgb"], render_baked(full, cam, 0)["rgb"]))
     print(f"occupied box vs whole lattice {value:.2f} dB")
     assert value >= 35.0
 
 
-def test_quantization_error_is_bounded(baked, tiny_ppo_run):
-    """Every occupied voxel's colour and opacity are the field's, to half a step of 8 bits: the colour the
-    mean over the training cameras' directions, weighted by their cosine with the density gradient."""
-    m, scene = load_baked(baked)
+@pytest.mark.parametrize("colour", ["sh1-grey", "diffuse"])
+def test_quantization_error_is_bounded(baked, baked_diffuse, tiny_ppo_run, colour):
+    """Every occupied voxel's colour, sheen and opacity are the field's, to half a step of 8 bits: the colour
+    (and k) fitted to the field's colours from the training cameras' directions, weighted by their cosine
+    with the density gradient (diffuse: their weighted mean)."""
+    bundle = baked if colour == "sh1-grey" else baked_diffuse
+    m, scene = load_baked(bundle)
     _, model, _, _ = load_run(tiny_ppo_run, torch.device("cpu"))
     v = scene.voxels.view(*m["field"]["dims"], 4)
     local = torch.nonzero(v[..., 3] > 0)[:200]
@@ -86,9 +101,18 @@ def test_quantization_error_is_bounded(baked, tiny_ppo_run):
     w = (dirs * torch.nn.functional.normalize(grad, dim=-1)[:, None]).sum(-1).clamp_min(0) + 1e-4
     with torch.no_grad():
         rgb = torch.stack([model.field(centre, dirs[:, j])[1] for j in range(dirs.shape[1])], 1)
-    rgb = (w[..., None] * rgb).sum(1) / w.sum(1, keepdim=True)
+    base, k = fit_colour(dirs, w, rgb, colour)
     got = v[local[:, 0], local[:, 1], local[:, 2], :3].float() / 255
-    assert (got - rgb).abs().max() <= 0.5 / 255 + 1e-4
+    assert (got - base.clamp(0, 1)).abs().max() <= 0.5 / 255 + 1e-4
+    if colour == "diffuse":
+        assert scene.sheen is None and "sheen" not in m["field"]
+        assert torch.allclose(base, (w[..., None] * rgb).sum(1) / w.sum(1, keepdim=True))
+    else:
+        scale = m["field"]["sheen_scale"]
+        flat = (local[:, 0] * v.shape[1] + local[:, 1]) * v.shape[2] + local[:, 2]
+        inside = (k.abs() <= scale).all(-1)  # the rest are clipped to the scale
+        assert inside.float().mean() > 0.9
+        assert (scene.sheen[flat][inside] - k[inside]).abs().max() <= 0.5 * scale / 127 + 1e-5
     h = voxel_size(model, RES)
     n = m["field"]["supersample"]
     sub = torch.stack(torch.meshgrid(*[(torch.arange(n) + 0.5) / n / RES] * 3, indexing="ij"), -1).view(-1, 3)
@@ -97,6 +121,42 @@ def test_quantization_error_is_bounded(baked, tiny_ppo_run):
         sigma = model.field.density(model.space.from_unit(u)).view(len(occ), -1).mean(1)
     a = v[local[:, 0], local[:, 1], local[:, 2], 3].float() / 255
     assert (a - (1 - torch.exp(-sigma * h))).abs().max() <= 0.5 / 255 + 1e-4
+
+
+def test_fit_colour_recovers_a_sheen():
+    """Colours that are exactly base + k . d over 12 directions give back base and k; the diffuse fit is
+    their weighted mean; the sheen's 8-bit codes decode to k within half a step."""
+    g = torch.Generator().manual_seed(0)
+    dirs = torch.nn.functional.normalize(torch.randn(50, 12, 3, generator=g), dim=-1)
+    base, k = torch.rand(50, 3, generator=g), 0.3 * torch.randn(50, 3, generator=g)
+    rgb = base[:, None, :] + (dirs * k[:, None, :]).sum(-1, keepdim=True)
+    w = torch.rand(50, 12, generator=g) + 0.1
+    b, kk = fit_colour(dirs.double(), w.double(), rgb.double(), "sh1-grey")
+    assert torch.allclose(b.float(), base, atol=1e-3) and torch.allclose(kk.float(), k, atol=1e-3)
+    mean, none = fit_colour(dirs, w, rgb, "diffuse")
+    assert none is None and torch.allclose(mean, (w[..., None] * rgb).sum(1) / w.sum(1, keepdim=True))
+    codes, scale = sheen_codes(k)
+    assert codes.dtype == torch.uint8 and int(codes.min()) >= 1
+    inside = k.abs() <= scale
+    assert inside.float().mean() > 0.99
+    assert (sheen_values(codes, scale) - k)[inside].abs().max() <= 0.5 * scale / 127 + 1e-6
+
+
+def test_a_zero_sheen_renders_the_diffuse_march(baked):
+    """k = 0 everywhere renders what the same voxels render without the sheen; the sheen's fetches are one
+    per occupied sample on top of the voxels'."""
+    m, scene = load_baked(baked)
+    cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 24, 20, m["camera"]["fov_x"])
+    with_sheen = render_baked(scene, cam, 0)
+    extra = with_sheen["fetches_per_ray"] - with_sheen["samples_per_ray"]
+    assert float(extra.sum()) > 0 and bool((extra <= with_sheen["samples_per_ray"]).all())
+    scene.sheen = torch.zeros_like(scene.sheen)
+    zero = render_baked(scene, cam, 0)
+    scene.sheen = None
+    plain = render_baked(scene, cam, 0)
+    assert torch.allclose(zero["rgb"], plain["rgb"], atol=1e-6)
+    assert torch.equal(plain["fetches_per_ray"], plain["samples_per_ray"])
+    assert not torch.allclose(with_sheen["rgb"], plain["rgb"], atol=1e-3)
 
 
 def test_chebyshev_distance_matches_brute_force():
@@ -122,16 +182,18 @@ def test_skipping_changes_nothing_but_the_fetches(baked):
     assert fast["samples_per_ray"].sum() < plain["samples_per_ray"].sum()
 
 
-def test_baked_render_is_close_to_the_field(baked, tiny_ppo_run):
-    """The reference render of the baked grid against the neural bundle's render of the same camera."""
-    m, scene = load_baked(baked)
-    cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 32, 32, m["camera"]["fov_x"])
-    ours = render_baked(scene, cam, 0)["rgb"]
+def test_baked_render_is_close_to_the_field(baked, baked_diffuse, tiny_ppo_run):
+    """The reference render of the baked grid against the neural bundle's render of the same camera; the
+    sheen's colour at least as close as the diffuse one."""
     _, model, _, _ = load_run(tiny_ppo_run, torch.device("cpu"))
-    ref = render_view(model, cam, 0, model.space, scene.background)["rgb"]
-    value = float(psnr(ours, ref))
-    print(f"baked vs field {value:.2f} dB")
-    assert value >= 20.0
+    values = []
+    for bundle in (baked, baked_diffuse):
+        m, scene = load_baked(bundle)
+        cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 32, 32, m["camera"]["fov_x"])
+        ref = render_view(model, cam, 0, model.space, scene.background)["rgb"]
+        values.append(float(psnr(render_baked(scene, cam, 0)["rgb"], ref)))
+    print(f"baked vs field: sh1-grey {values[0]:.2f} dB, diffuse {values[1]:.2f} dB")
+    assert values[1] >= 20.0 and values[0] >= values[1] - 0.1
 
 
 def test_march_of_a_ray_that_misses(baked):
@@ -160,6 +222,11 @@ def test_truncated_and_corrupt_baked_bundles_are_one_line_errors(baked, tmp_path
     (b / "weights.bin").write_bytes(data)
     (b / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(BundleError, match="manifest.json: inconsistent"):
+        load_baked(b)
+    m = json.loads((baked / "manifest.json").read_text())
+    m["tensors"]["baked.sheen"]["shape"] = [m["tensors"]["baked.sheen"]["nbytes"]]  # the same bytes, flat
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="manifest.json: inconsistent .*sheen"):
         load_baked(b)
     del m["field"]["dims"]  # a bundle of the first layout (the whole scene box): one line, what to do
     (b / "manifest.json").write_text(json.dumps(m))

@@ -36,6 +36,13 @@ def baked(tiny_ppo_run, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def baked_diffuse(tiny_ppo_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("baked_view_diffuse") / "bundle"
+    export_baked_run(tiny_ppo_run, out, BakeConfig(resolution=32, colour="diffuse"))
+    return out
+
+
+@pytest.fixture(scope="module")
 def browser():
     with open_browser() as b:
         yield b
@@ -56,15 +63,18 @@ def frame(browser, bundle, **extra):
     return state, img
 
 
-def test_browser_matches_the_baked_reference(baked, browser):
-    state, img = frame(browser, baked)
+@pytest.mark.parametrize("colour", ["sh1-grey", "diffuse"])
+def test_browser_matches_the_baked_reference(baked, baked_diffuse, browser, colour):
+    bundle = baked if colour == "sh1-grey" else baked_diffuse
+    assert ("sheen" in read_manifest(bundle)["field"]) == (colour == "sh1-grey")
+    state, img = frame(browser, bundle)
     assert state["sampler"] == "baked" and (state["width"], state["height"]) == FRAME
-    m, scene = load_baked(baked)
+    m, scene = load_baked(bundle)
     ref = render_baked(scene, single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), *FRAME, m["camera"]["fov_x"]), 0)
     ref_img = (ref["rgb"].numpy() * 255 + 0.5).astype(np.uint8)
     value = float(psnr(torch.from_numpy(img[..., :3] / 255.0), torch.from_numpy(ref_img / 255.0)))
     spp = float(ref["samples_per_ray"].mean())
-    print(f"baked: browser vs PyTorch {value:.2f} dB, fetches/px {state['samplesPerPixel']:.3f} vs {spp:.3f}")
+    print(f"baked {colour}: browser vs PyTorch {value:.2f} dB, fetches/px {state['samplesPerPixel']:.3f} vs {spp:.3f}")
     assert value >= MIN_PSNR
     assert spp > 0 and abs(state["samplesPerPixel"] - spp) <= 0.05 * spp
 

@@ -212,6 +212,9 @@ def _add_export(sub) -> None:
     s.add_argument("--bake-resolution", type=_positive_int, default=None,
                    help="a baked voxel's size: voxels along the scene box's side (256); the grid keeps only the "
                         "occupied part of that lattice")
+    s.add_argument("--bake-colour", choices=("sh1-grey", "diffuse"), default=None,
+                   help="a baked voxel's colour: sh1-grey (default), a colour plus a view-dependent sheen shared by "
+                        "the channels, one texel fetch more per occupied sample; diffuse: the colour alone")
     s.add_argument("--device", default="auto", help=DEVICE_HELP + ": where the field runs to bake it (--format "
                    "baked); the neural format only reads and quantizes the weights, on the CPU")
     s.set_defaults(func=cmd_export)

@@ -210,6 +210,8 @@ def cmd_export(args) -> int:
         cfg = BakeConfig(early_termination=args.early_termination)
         if args.bake_resolution is not None:
             cfg = dataclasses.replace(cfg, resolution=args.bake_resolution)
+        if args.bake_colour is not None:
+            cfg = dataclasses.replace(cfg, colour=args.bake_colour)
         print(format_summary(export_baked_run(Path(args.run), Path(args.output), cfg, args.include_source,
                                               device=device)))
         return 0

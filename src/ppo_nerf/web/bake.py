@@ -1,16 +1,20 @@
 """``ppo-nerf export --format baked``: the trained field sampled once into a voxel grid the viewer reads with
-one texel fetch per sample and no field arithmetic (a PlenOctree-style baked grid; docs/web.md says why this
-one).
+one texel fetch per sample (two where it is occupied, for the view-dependent colour) and no field arithmetic
+(a PlenOctree-style baked grid; docs/web.md says why this one).
 
 Voxels have the sides of a ``resolution``^3 lattice over the scene box (bounded scenes only, so far), but the
 grid keeps only the lattice's smallest box that holds every occupied voxel: (nx, ny, nz) voxels, one RGBA8
 texel each, i along x, k along z (flat index ``(i ny + j) nz + k``). The object's own box, not the scene's,
 so the same texture memory buys finer voxels:
 
-- an occupied voxel: rgb = the field's colour at its centre, averaged over view directions from the training
-  cameras (or a Fibonacci sphere where the run has none), each weighted by how squarely it faces the surface
-  (the density's gradient): a direction from behind the surface was never trained, and its colour is
-  anything; a = q in 1..255, its opacity over one voxel's length, ``1 - exp(-sigma h)``, times 255;
+- an occupied voxel: a = q in 1..255, its opacity over one voxel's length, ``1 - exp(-sigma h)``, times 255;
+  rgb its colour, fitted to the field's colours at its centre seen from the training cameras (or a Fibonacci
+  sphere where the run has none), each weighted by how squarely it faces the surface (the density's
+  gradient): a direction from behind the surface was never trained, and its colour is anything. With
+  ``colour = "sh1-grey"`` (the default) the colour follows the view: ``rgb + k . d`` for the ray's unit
+  direction d, k (3) shared by the three channels (a white sheen: the degree-1 spherical harmonics with one
+  set of coefficients), stored in a second texel of ``baked.sheen``; with ``"diffuse"``, rgb alone (the
+  weighted mean);
 - an empty voxel (a = 0): r = D, the Chebyshev distance in voxels to the nearest occupied one (capped at
   255), so a ray skips the (2D - 1)^3 voxels around it that are all empty in one step.
 
@@ -36,6 +40,13 @@ BAKED_KIND = "baked"
 """``manifest["kind"]`` of a baked bundle (a neural one says "neural", or nothing: bundles before the key)."""
 VOXELS = "baked.voxels"
 ALPHA = "baked.alpha"
+SHEEN = "baked.sheen"
+"""uint8 (nx, ny, nz, 4): an occupied voxel's k as ``128 + round(127 k / sheen_scale)`` in its first three
+bytes (the fourth is 0, as are the empty voxels': never read)."""
+COLOURS = ("sh1-grey", "diffuse")
+SHEEN_QUANTILE = 0.999
+"""The quantile of |k| over the occupied voxels that sets sheen_scale: the rarer larger ones are clipped to it,
+and the rest keep their 8 bits of resolution."""
 FACING_FLOOR = 1e-4
 """Weight of a view direction that meets the surface from behind: the mean stays defined where none faces it."""
 MAX_DISTANCE = 255
@@ -51,8 +62,12 @@ class BakeConfig:
     samples_per_voxel: float = 2.0
     """Marching steps per voxel side (the step is the smallest voxel side / this)."""
     directions: int = 16
-    """View directions the diffuse colour averages over: towards this many training cameras, evenly spaced
-    in their order (a Fibonacci sphere of this many where the run records no cameras)."""
+    """View directions the colour is fitted to: towards this many training cameras, evenly spaced in their
+    order (a Fibonacci sphere of this many where the run records no cameras)."""
+    colour: str = "sh1-grey"
+    """How a voxel's colour follows the view: "sh1-grey" (default), a base colour plus k . d with k shared by
+    the channels (one texel fetch more per occupied sample; 0.5 dB from the field's own colour on lego where
+    the diffuse mean costs 1.9, docs/benchmarks.md), or "diffuse", the weighted mean alone."""
     supersample: int = 1
     """Density points per voxel side, averaged (a box-filtered density, so that thin parts are not missed
     between centres). 1, the centre alone, is as good on lego at 256: 0.04 dB closer to the photos and
@@ -126,12 +141,32 @@ def view_directions(points: torch.Tensor, cameras: Optional[torch.Tensor], n: in
     return F.normalize(points[:, None, :] - pick[None], dim=-1)
 
 
-def _colour(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig, cameras: Optional[torch.Tensor]) -> torch.Tensor:
-    """The field's colour at each voxel's centre (V, 3): the mean over its view directions, each weighted by
-    how squarely it meets the surface (its cosine with the density gradient, at least FACING_FLOOR)."""
+def fit_colour(dirs: torch.Tensor, w: torch.Tensor, rgb: torch.Tensor, colour: str
+               ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """base (P, 3) and k (P, 3) (None for "diffuse") of the colour ``base + k . d`` that fits the field's
+    colours ``rgb`` (P, V, 3), seen along ``dirs`` (P, V, 3) with weights ``w`` (P, V), by weighted least
+    squares ("diffuse": the weighted mean, k = 0)."""
+    if colour == "diffuse":
+        return (w[..., None] * rgb).sum(1) / w.sum(1, keepdim=True), None
+    # unknowns u = [base (3), k (3)]; each view gives three equations rgb_v[c] = base[c] + dirs_v . k
+    design = torch.cat([torch.eye(3, dtype=rgb.dtype).expand(*dirs.shape[:2], 3, 3),
+                        dirs[:, :, None, :].expand(-1, -1, 3, -1)], -1).flatten(1, 2)  # (P, V*3, 6)
+    wv = w.repeat_interleave(3, 1)[..., None]  # (P, V*3, 1)
+    # the ridge keeps k defined where all views come from one side (or there is a single one)
+    gram = design.transpose(1, 2) @ (wv * design) + 1e-4 * torch.eye(6, dtype=rgb.dtype)
+    u = torch.linalg.solve(gram, design.transpose(1, 2) @ (wv * rgb.flatten(1, 2)[..., None]))[..., 0]  # (P, 6)
+    return u[:, :3], u[:, 3:]
+
+
+def _colour(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig, cameras: Optional[torch.Tensor]
+            ) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """Each voxel's base colour and k (V, 3) (k None for "diffuse"), fitted to the field's colours at its
+    centre (:func:`fit_colour`), each view weighted by how squarely it meets the surface (its cosine with
+    the density gradient, at least FACING_FLOOR)."""
     dev = _device(model)
     n = cfg.directions if cameras is None else min(cfg.directions, len(cameras))
-    out = torch.zeros(len(flat), 3)
+    base = torch.zeros(len(flat), 3)
+    sheen = None if cfg.colour == "diffuse" else torch.zeros(len(flat), 3)
     step = max(cfg.chunk // n, 1)
     for a in range(0, len(flat), step):
         part = flat[a:a + step]
@@ -144,9 +179,24 @@ def _colour(model: NGPModel, flat: torch.Tensor, cfg: BakeConfig, cameras: Optio
         w = (d * F.normalize(grad, dim=-1)[:, None, :]).sum(-1).clamp_min(0.0) + FACING_FLOOR  # (P, V)
         with torch.no_grad():
             _, rgb = model.field(x[:, None, :].expand(-1, d.shape[1], -1).reshape(-1, 3), d.reshape(-1, 3))
-        rgb = rgb.view(len(part), -1, 3)
-        out[a:a + len(part)] = ((w[..., None] * rgb).sum(1) / w.sum(1, keepdim=True)).cpu()
-    return out
+        b, k = fit_colour(d, w, rgb.view(len(part), -1, 3), cfg.colour)
+        base[a:a + len(part)] = b.cpu()
+        if sheen is not None:
+            sheen[a:a + len(part)] = k.cpu()
+    return base, sheen
+
+
+def sheen_codes(k: torch.Tensor) -> tuple[torch.Tensor, float]:
+    """uint8 codes (V, 3) of k (V, 3) and the scale they are in: ``128 + round(127 k / scale)``, 1..255, the
+    scale the SHEEN_QUANTILE of |k| (at least 1e-3)."""
+    mags = k.abs().flatten().double().numpy()
+    scale = float(np.float32(max(float(np.quantile(mags, SHEEN_QUANTILE)) if len(mags) else 0.0, 1e-3)))
+    return (128.0 + torch.round(127.0 * (k / scale).clamp(-1.0, 1.0))).to(torch.uint8), scale
+
+
+def sheen_values(codes: torch.Tensor, scale: float) -> torch.Tensor:
+    """k (float32) of uint8 ``codes``: the decoding the viewer's shader does, in the same order."""
+    return (codes.float() - 128.0) / 127.0 * float(np.float32(scale))
 
 
 def chebyshev_distance(occupied: torch.Tensor, cap: int = MAX_DISTANCE) -> torch.Tensor:
@@ -179,6 +229,8 @@ class BakedGrid:
 
     voxels: np.ndarray  # (nx, ny, nz, 4) uint8
     alpha: np.ndarray  # (256,) float32: each q's opacity over one marching step
+    sheen: Optional[np.ndarray]  # (nx, ny, nz, 4) uint8: SHEEN's codes, or None (colour "diffuse")
+    sheen_scale: float  # the codes' scale (0 without them)
     first: tuple[int, int, int]  # the box's first voxel on the resolution^3 lattice of the scene box
     box: tuple[list[float], list[float]]  # the box in world units: lo, hi (x, y, z)
 
@@ -195,6 +247,8 @@ def occupied_box(ijk: torch.Tensor, r: int) -> tuple[torch.Tensor, torch.Tensor]
 @torch.no_grad()
 def bake(model: NGPModel, cfg: BakeConfig, cameras: Optional[torch.Tensor] = None) -> BakedGrid:
     """The baked grid of ``model``; ``cameras`` (C, 3): the training cameras' world positions, if known."""
+    if cfg.colour not in COLOURS:
+        raise PPONeRFError(f"--colour {cfg.colour}: not one of {', '.join(COLOURS)}")
     if model.space.unbounded:
         raise PPONeRFError("--format baked: unbounded scenes are not baked yet (export the neural bundle: --format neural)")
     model = model.eval()
@@ -205,7 +259,8 @@ def bake(model: NGPModel, cfg: BakeConfig, cameras: Optional[torch.Tensor] = Non
     q = torch.round(alpha_from_density(sigma, h).clamp(0, 1) * 255.0).to(torch.uint8)
     keep = q > 0
     flat, q = flat[keep], q[keep]
-    rgb = torch.round(_colour(model, flat, cfg, cameras).clamp(0, 1) * 255.0).to(torch.uint8)
+    base, k = _colour(model, flat, cfg, cameras)
+    rgb = torch.round(base.clamp(0, 1) * 255.0).to(torch.uint8)
     ijk = torch.stack([flat // (r * r), (flat // r) % r, flat % r], -1)
     first, size = occupied_box(ijk, r)
     nx, ny, nz = size.tolist()
@@ -217,8 +272,14 @@ def bake(model: NGPModel, cfg: BakeConfig, cameras: Optional[torch.Tensor] = Non
     voxels[:, 0] = chebyshev_distance(occupied.view(nx, ny, nz)).view(-1)
     voxels[at, :3] = rgb
     voxels[at, 3] = q
+    sheen, scale = None, 0.0
+    if k is not None:
+        codes, scale = sheen_codes(k)
+        sheen = torch.zeros(nx * ny * nz, 4, dtype=torch.uint8)
+        sheen[at, :3] = codes
+        sheen = sheen.view(nx, ny, nz, 4).numpy()
     lo, hi = model.space.aabb.detach().cpu().double()
     side = (hi - lo) / r
     box = ((lo + first.double() * side).tolist(), (lo + (first + size).double() * side).tolist())
     return BakedGrid(voxels=voxels.view(nx, ny, nz, 4).numpy(), alpha=alpha_table(step_length(model, cfg), h),
-                     first=tuple(first.tolist()), box=box)
+                     sheen=sheen, sheen_scale=scale, first=tuple(first.tolist()), box=box)

@@ -5,12 +5,15 @@ The march, per ray (bounded scenes): the slab test against the grid's box (``fie
 the scene box) gives [near, far]; samples sit on the
 lattice ``t_i = near + (i + 0.5) step``; each reads the voxel containing it (nearest, one texel fetch):
 
-- occupied (a > 0): composite ``alpha[a]`` with the voxel's colour front to back, go to i + 1;
+- occupied (a > 0): composite ``alpha[a]`` with the voxel's colour front to back, go to i + 1; the colour is
+  its rgb / 255, plus ``k . d`` for the ray's unit direction d where the bundle has ``field.sheen`` (k read from
+  the same voxel of that second texture, a second fetch), clamped to [0, 1];
 - empty (a = 0, r = D): the voxels within D - 1 of it are all empty, so jump to the first lattice sample past
   the ray's exit from that box (at least i + 1).
 
 It stops at ``far``, below the transmittance ``early_termination``, or after ``max_steps`` fetches. Samples per
-pixel counts every fetch (empty ones included): that is what the texel budget pays for.
+pixel counts the voxel fetches (empty ones included); the sheen's fetches are one more per occupied sample, and
+the reference counts them apart (``fetches``): the texel budget pays for both.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from ppo_nerf import __version__
 from ppo_nerf.files import atomic_write_bytes
 from ppo_nerf.models import NGPModel
 
-from .bake import ALPHA, BAKED_KIND, VOXELS, BakeConfig, bake, step_length, voxel_size
+from .bake import ALPHA, BAKED_KIND, SHEEN, VOXELS, BakeConfig, bake, sheen_values, step_length, voxel_size
 from .bundle import BundleError, read_tensors
 from .export import FORMAT, FORMAT_VERSION, ExportSummary, _camera_section, _check_output, _scene_section, _Writer, \
     copy_viewer
@@ -40,6 +43,8 @@ def baked_sections(model: NGPModel, cfg: BakeConfig, w: _Writer,
     grid = bake(model, cfg, cameras)
     w.add(VOXELS, grid.voxels)
     w.add(ALPHA, grid.alpha)
+    if grid.sheen is not None:
+        w.add(SHEEN, grid.sheen)
     r = cfg.resolution
     dims = list(grid.voxels.shape[:3])
     step = step_length(model, cfg)
@@ -50,9 +55,15 @@ def baked_sections(model: NGPModel, cfg: BakeConfig, w: _Writer,
                        "occupied part of a resolution^3 lattice of the scene box, from its voxel first); a > 0: rgb "
                        "colour, a = 255 (1 - exp(-sigma voxel_size)); a = 0: r = Chebyshev distance in voxels to an "
                        "occupied one",
-             "colour": "the field's colour at the voxel centre, mean over directions from "
+             "colour": ("rgb + k . d, k from sheen, " if grid.sheen is not None else "rgb, ")
+                       + "fitted by least squares to the field's colours at the voxel centre seen from "
                        + ("the training cameras" if cameras is not None and len(cameras) else "a Fibonacci sphere")
                        + ", weighted by their cosine with the density gradient"}
+    if grid.sheen is not None:
+        field.update({"sheen": SHEEN, "sheen_scale": grid.sheen_scale,
+                      "sheen_layout": "uint8 (nx, ny, nz, 4) as voxels; an occupied voxel's k = (byte - 128) / 127 "
+                                      "sheen_scale in its first three bytes, the colour rgb / 255 + k . d, d the ray's "
+                                      "unit direction, clamped to [0, 1]"})
     sampler = {"kind": BAKED_KIND, "modes": [BAKED_KIND], "step": step, "max_steps": max_steps(grid.box, step),
                "early_termination": cfg.early_termination, "n_bins": 255,
                "occupied_fraction": float((grid.voxels[..., 3] > 0).mean()),  # of the box's voxels
@@ -91,7 +102,8 @@ def export_baked(model: NGPModel, info: dict, background, output: Path, step: in
     total = sum(p.stat().st_size for p in output.iterdir() if p.is_file() and not p.name.startswith("."))
     return ExportSummary(bundle=str(output), total_bytes=total, weights_bytes=len(blob),
                          weights_gzip_bytes=len(gzip.compress(blob, 6)),
-                         parts={"voxels": w.tensors[VOXELS]["nbytes"], "alpha": w.tensors[ALPHA]["nbytes"]},
+                         parts={"voxels": w.tensors[VOXELS]["nbytes"], "alpha": w.tensors[ALPHA]["nbytes"],
+                                **({"sheen": w.tensors[SHEEN]["nbytes"]} if SHEEN in w.tensors else {})},
                          modes=[BAKED_KIND], step=int(step), precision="u8")
 
 
@@ -106,6 +118,12 @@ class BakedScene:
         if v is None or a is None or v.dtype != np.uint8 or list(v.shape) != [*dims, 4] or a.shape != (256,):
             raise BundleError(f"the baked tensors are not uint8 ({', '.join(map(str, dims))}, 4) voxels and a "
                               "256-entry alpha table")
+        self.sheen = None  # (N, 3) float32 k of each voxel, or None: a diffuse bundle
+        if "sheen" in f:
+            k = tensors.get(f["sheen"])
+            if k is None or k.dtype != np.uint8 or list(k.shape) != [*dims, 4]:
+                raise BundleError(f"the sheen tensor {f['sheen']} is not uint8 ({', '.join(map(str, dims))}, 4)")
+            self.sheen = sheen_values(torch.from_numpy(k.reshape(-1, 4)[:, :3].astype(np.int64)), float(f["sheen_scale"]))
         self.dims = torch.tensor(dims, dtype=torch.int64)
         self.voxels = torch.from_numpy(v.reshape(-1, 4).astype(np.int64))
         self.alpha = torch.from_numpy(a.astype(np.float32))
@@ -148,11 +166,11 @@ def export_baked_run(run_dir: Path, output: Path, cfg: BakeConfig, include_sourc
         source["run"] = str(Path(run_dir).resolve())
     info = read_scene_info(Path(run_dir))
     if "camera_centres" not in info:  # a run from before scene.json had them: its dataset's, where it is at hand
-        info["camera_centres"] = _training_cameras(cfg_run)
+        info["camera_centres"] = training_cameras(cfg_run)
     return export_baked(model, info, cfg_run.background, Path(output), step, source, cfg)
 
 
-def _training_cameras(cfg_run) -> Optional[list]:
+def training_cameras(cfg_run) -> Optional[list]:
     """The training cameras' centres read from the run's dataset, or None where it cannot be read."""
     from ppo_nerf.data.dataset import load_dataset
     from ppo_nerf.errors import PPONeRFError

@@ -41,8 +41,10 @@ def box_exit(scene: BakedScene, o, d, v, dist) -> torch.Tensor:
 
 @torch.no_grad()
 def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torch.Tensor]:
-    """rgb (R, 3) on the background, opacity (R,), samples (R,): the fetches each ray made."""
+    """rgb (R, 3) on the background, opacity (R,), samples (R,): the voxel fetches each ray made, fetches (R,):
+    those and the sheen's."""
     o, d = o.float(), d.float()
+    unit = d / d.norm(dim=-1, keepdim=True)  # GLSL's normalize(d)
     lo, hi = scene.aabb
     ext = hi - lo
     dims, step = scene.dims, scene.step
@@ -52,6 +54,7 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
     C = torch.zeros(len(o), 3)
     opacity = torch.zeros(len(o))
     n = torch.zeros(len(o), dtype=torch.int64)
+    hits = torch.zeros(len(o), dtype=torch.int64)
     active = far > near
     for _ in range(scene.max_steps):
         t = near + (i.float() + 0.5) * step
@@ -60,28 +63,35 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
             break
         u = ((o + d * t[:, None] - lo) / ext).clamp(0.0, 1.0)
         v = torch.minimum((u * dims.float()).floor().long().clamp_min(0), dims - 1)
-        texel = scene.voxels[(v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]]
+        flat = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
+        texel = scene.voxels[flat]
         n += active.long()
         occupied = texel[:, 3] > 0
         alpha = scene.alpha[texel[:, 3]]
         hit = active & occupied
         w = torch.where(hit, T * alpha, torch.zeros_like(T))
-        C += w[:, None] * (texel[:, :3].float() / 255.0)
+        colour = texel[:, :3].float() / 255.0
+        if scene.sheen is not None:
+            colour = (colour + (scene.sheen[flat] * unit).sum(-1, keepdim=True)).clamp(0.0, 1.0)
+            hits += hit.long()
+        C += w[:, None] * colour
         opacity += w
         T = torch.where(hit, T * (1.0 - alpha), T)
         te = box_exit(scene, o, d, v, texel[:, 0])
         jump = torch.ceil(((te - near) / step - 0.5).clamp(max=MAX_LATTICE)).long()
         i = torch.where(occupied, i + 1, torch.maximum(i + 1, jump))
     rgb = C + (1.0 - opacity)[:, None] * scene.background
-    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n}
+    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "fetches": n + hits}
 
 
 def render_baked(scene: BakedScene, cameras: Cameras, index: int, chunk: int = 1 << 14) -> dict[str, torch.Tensor]:
-    """One camera's image from the baked grid: rgb (H, W, 3), opacity (H, W), samples_per_ray (H, W)."""
+    """One camera's image from the baked grid: rgb (H, W, 3), opacity (H, W), samples_per_ray (H, W) (voxel
+    fetches), fetches_per_ray (H, W) (with the sheen's)."""
     origins, directions = camera_rays(cameras, index)
     parts = [march(scene, origins[a:a + chunk].cpu(), directions[a:a + chunk].cpu())
              for a in range(0, len(origins), chunk)]
     h, w = cameras.height, cameras.width
     return {"rgb": torch.cat([p["rgb"] for p in parts]).view(h, w, 3),
             "opacity": torch.cat([p["opacity"] for p in parts]).view(h, w),
-            "samples_per_ray": torch.cat([p["samples"] for p in parts]).view(h, w).float()}
+            "samples_per_ray": torch.cat([p["samples"] for p in parts]).view(h, w).float(),
+            "fetches_per_ray": torch.cat([p["fetches"] for p in parts]).view(h, w).float()}

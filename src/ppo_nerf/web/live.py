@@ -63,13 +63,17 @@ def bundle_for_run(run_dir: Path, quiet: bool = False, kind: str = "neural", bak
     m = bundle_manifest(manifest) or {}
     current = m.get("format_version") == FORMAT_VERSION and m.get("kind", "neural") == kind
     if kind == "baked":
-        current = current and "dims" in m.get("field", {})  # baked bundles of the first layout: the whole box
+        from .bake import BakeConfig
+
+        bake = bake or BakeConfig()
+        f = m.get("field", {})
+        # baked bundles of the first layout (the whole box), or of another colour than asked, are made again
+        current = current and "dims" in f and ("sheen" in f) == (bake.colour != "diffuse")
     if not ckpts or not current or manifest.stat().st_mtime < ckpts[-1].stat().st_mtime:
         if kind == "baked":
-            from .bake import BakeConfig
             from .baked_bundle import export_baked_run
 
-            summary = export_baked_run(run_dir, bundle, bake or BakeConfig())
+            summary = export_baked_run(run_dir, bundle, bake)
         else:
             summary = export_run(run_dir, bundle)
         if not quiet:

@@ -1,6 +1,7 @@
 // The baked bundle's renderer (manifest kind "baked"): one RGBA8UI 3D texture of voxels (field.dims, over the
-// occupied box field.box, not the whole scene box), one marching pass with
-// one texel fetch per sample and no field arithmetic. The march is src/ppo_nerf/web/baked_render.py's, line for
+// occupied box field.box, not the whole scene box), and where the bundle has field.sheen a second one of each
+// voxel's view-dependent term k; one marching pass with one texel fetch per sample (two where it is occupied:
+// the colour rgb / 255 + k . d) and no field arithmetic. The march is src/ppo_nerf/web/baked_render.py's, line for
 // line (that is the reference the browser is tested against): the lattice t_i = near + (i + 0.5) step, an
 // occupied voxel composited with its alpha[a], an empty one (r = D) jumped past the box of voxels within D - 1.
 // Same interface as renderer.js's Renderer, so the scheduler, budget, accumulation and heat map are shared.
@@ -15,8 +16,15 @@ export const BAKED_KIND = "baked";
 export function bakedFS(manifest) {
   const s = manifest.sampler;
   const [NX, NY, NZ] = manifest.field.dims;
+  const sheen = manifest.field.sheen !== undefined;
+  const colour = sheen
+    ? `uvec4 sh = texelFetch(uSheen, v.zyx, 0);
+      vec3 rgb = clamp(vec3(texel.rgb) / 255.0 + dot((vec3(sh.xyz) - 128.0) / 127.0 * uSheenScale, dn), 0.0, 1.0);`
+    : "vec3 rgb = vec3(texel.rgb) / 255.0;";
   return HEADER + "precision highp usampler3D;\n" + CAMERA + `
 uniform usampler3D uVoxels;   // rgb colour, a = opacity code; a = 0: r = distance to an occupied voxel
+uniform usampler3D uSheen;    // an occupied voxel's k: 128 + 127 k / uSheenScale (bundles with field.sheen)
+uniform float uSheenScale;
 layout(std140) uniform AlphaLut { vec4 uAlpha[64]; };
 uniform vec3 uBackground;
 uniform vec3 uExt;            // the grid box's sides
@@ -28,6 +36,7 @@ layout(location = 1) out vec4 oOpacity;
 void main() {
   vec3 o, d;
   cameraRay(o, d);
+  vec3 dn = normalize(d);
   vec2 nf = intersectBox(o, d);
   float near = nf.x;
   float far = nf.y;
@@ -48,7 +57,8 @@ void main() {
     if (q > 0) {
       float alpha = uAlpha[q >> 2][q & 3];
       float w = T * alpha;
-      C += w * (vec3(texel.rgb) / 255.0);
+      ${colour}
+      C += w * rgb;
       opacity += w;
       T *= 1.0 - alpha;
       i++;
@@ -71,6 +81,16 @@ void main() {
 `;
 }
 
+/** An RGBA8UI 3D texture of (nx, ny, nz, 4) bytes, i along x (so the texture's own x is k), nearest. */
+function voxelTexture(gl, [NX, NY, NZ], bytes) {
+  const tex = gl.createTexture();
+  gl.bindTexture(gl.TEXTURE_3D, tex);
+  gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+  gl.texImage3D(gl.TEXTURE_3D, 0, gl.RGBA8UI, NZ, NY, NX, 0, gl.RGBA_INTEGER, gl.UNSIGNED_BYTE, bytes);
+  for (const k of [gl.TEXTURE_MIN_FILTER, gl.TEXTURE_MAG_FILTER]) gl.texParameteri(gl.TEXTURE_3D, k, gl.NEAREST);
+  return tex;
+}
+
 export class BakedRenderer {
   constructor(gl, manifest, tensors) {
     this.gl = gl;
@@ -86,11 +106,15 @@ export class BakedRenderer {
     if (voxels.length !== NX * NY * NZ * 4) {
       throw new ViewerError(`tensor ${f.voxels}: ${voxels.length} bytes, not ${NX} x ${NY} x ${NZ} x 4`);
     }
-    this.voxelTex = gl.createTexture();
-    gl.bindTexture(gl.TEXTURE_3D, this.voxelTex);
-    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-    gl.texImage3D(gl.TEXTURE_3D, 0, gl.RGBA8UI, NZ, NY, NX, 0, gl.RGBA_INTEGER, gl.UNSIGNED_BYTE, voxels);
-    for (const k of [gl.TEXTURE_MIN_FILTER, gl.TEXTURE_MAG_FILTER]) gl.texParameteri(gl.TEXTURE_3D, k, gl.NEAREST);
+    this.voxelTex = voxelTexture(gl, f.dims, voxels);
+    this.sheenTex = null;
+    if (f.sheen !== undefined) {
+      const sheen = tensors.raw(f.sheen);
+      if (sheen.length !== NX * NY * NZ * 4) {
+        throw new ViewerError(`tensor ${f.sheen}: ${sheen.length} bytes, not ${NX} x ${NY} x ${NZ} x 4`);
+      }
+      this.sheenTex = voxelTexture(gl, [NX, NY, NZ], sheen);
+    }
     const alpha = tensors.raw(f.alpha);
     if (alpha.length !== 256) throw new ViewerError(`tensor ${f.alpha}: ${alpha.length} entries, not 256`);
     this.alphaUbo = uniformBuffer(gl, Float32Array.from(alpha));
@@ -135,6 +159,13 @@ export class BakedRenderer {
     gl.activeTexture(gl.TEXTURE0);
     gl.bindTexture(gl.TEXTURE_3D, this.voxelTex);
     gl.uniform1i(u.uVoxels, 0);
+    if (this.sheenTex) {
+      gl.activeTexture(gl.TEXTURE1);
+      gl.bindTexture(gl.TEXTURE_3D, this.sheenTex);
+      gl.uniform1i(u.uSheen, 1);
+      gl.uniform1f(u.uSheenScale, this.manifest.field.sheen_scale);
+      gl.activeTexture(gl.TEXTURE0);
+    }
     gl.drawArrays(gl.TRIANGLES, 0, 3);
     gl.disable(gl.SCISSOR_TEST);
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
@@ -143,6 +174,7 @@ export class BakedRenderer {
   dispose() {
     const gl = this.gl;
     gl.deleteTexture(this.voxelTex);
+    if (this.sheenTex) gl.deleteTexture(this.sheenTex);
     gl.deleteBuffer(this.alphaUbo);
     for (const p of Object.values(this.programs)) gl.deleteProgram(p.march.program);
     gl.deleteVertexArray(this.vao);
