@@ -1,6 +1,6 @@
-"""Side by side on two lego test views: photo, the field (PyTorch), the baked bundle (its PyTorch reference),
-and both error maps (|error| x 5), written to --output (docs/figures/baked_vs_field_lego_256.png in docs/benchmarks.md). Paths as in
-docs/benchmarks.md.
+"""Side by side on two test views (lego's 2 and 8 by default): photo, the field (PyTorch), the baked bundle (its
+PyTorch reference), and both error maps (|error| x 5), written to --output (docs/figures/baked_vs_field_*.png in
+docs/benchmarks.md). Paths as in docs/benchmarks.md.
 
     python benchmarks/baked_side_by_side.py --run RUN --bundle BAKED_BUNDLE [--views 2 8] --output PNG
 """

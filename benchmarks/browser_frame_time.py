@@ -110,7 +110,8 @@ class Reference:
                 out = render_view(model, cam, 0, model.space, torch.tensor(self.m["scene"]["background"]))
             self.cache[mode] = ((out["rgb"].numpy() * 255 + 0.5).astype(np.uint8),
                                 float(out["samples_per_ray"].float().mean()),
-                                float((out["fetches_per_ray"] - out["samples_per_ray"]).mean()) if mode == "baked" else 0.0)
+                                *((float(out["hits_per_ray"].mean()),
+                                   float(out["iterations_per_ray"].mean())) if mode == "baked" else (0.0, None)))
         return self.cache[mode]
 
 
@@ -126,14 +127,15 @@ def compare(page, ref, mode: str) -> dict:
     import imageio.v2 as imageio
 
     img = imageio.imread(io.BytesIO(page.snapshot_png()))[..., :3]
-    want, spp, _ = ref(mode)
+    want, spp, _, _ = ref(mode)
     return {"psnr_vs_pytorch": float(psnr(torch.from_numpy(img / 255.0), torch.from_numpy(want / 255.0))),
             "pytorch_samples_per_pixel": spp}
 
 
-def cost_of(m: dict, sampler: str, spp: float, hits: float = 0.0) -> dict:
-    """``hits``: the baked bundle's occupied samples per pixel (its sheen fetches), from the PyTorch reference."""
-    return baked_cost(m, spp, hits) if sampler == "baked" else pixel_cost(m, sampler, spp)
+def cost_of(m: dict, sampler: str, spp: float, hits: float = 0.0, iterations=None) -> dict:
+    """``hits``, ``iterations``: the baked bundle's occupied samples per pixel (each adds the sheen) and its
+    march's steps, from the PyTorch reference."""
+    return baked_cost(m, spp, hits, iterations) if sampler == "baked" else pixel_cost(m, sampler, spp)
 
 
 def steady(targets, args) -> list[dict]:
@@ -158,7 +160,7 @@ def steady(targets, args) -> list[dict]:
             print(f"round {rnd + 1}: {s:10s} median {r['medianMs']:9.1f} ms, {r['samplesPerPixel']:.2f} samples/px", flush=True)
     results = []
     for _, m, ref, s in targets:
-        cost = cost_of(m, s, spp[s], ref(s)[2])
+        cost = cost_of(m, s, spp[s], *ref(s)[2:])
         results.append({"sampler": s, "frames": len(frames_ms[s]), "median_ms": median(frames_ms[s]),
                         "frames_ms": frames_ms[s], "samples_per_pixel": spp[s], **checks[s],
                         "fetches_per_pixel": cost["fetches"], "macs_per_pixel": cost["macs"],

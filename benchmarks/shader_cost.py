@@ -59,14 +59,29 @@ index (3), then either compositing (alpha times T, 3 colour, opacity, T: 6) or t
 3 subtract + 3 divide, the lattice index 2: 14), plus the loop's t (1)."""
 
 
-BAKED_SHEEN_MACS = 15
-"""Per occupied sample of a bundle with field.sheen: k decoded (3 subtract, 3 divide, 3 multiply), k . d (3)
-and its sum with the colour (3)."""
+BAKED_SHEEN_MACS = 18
+"""Per occupied sample of a bundle with field.sheen: k unpacked from the texel's high bytes (3 shifts), decoded
+(3 subtract, 3 divide, 3 multiply), k . d (3) and its sum with the colour (3)."""
 
 
-def baked_cost(m: dict, spp: float, hits: float = 0.0) -> dict:
+BAKED_UNBOUNDED_RAY_MACS = 50
+"""Per pixel of an unbounded baked pass: the camera ray (30) and its bins against the inner box (rayBins: the
+slab test, the closest approach, the three parts of s: 20)."""
+BAKED_UNBOUNDED_STEP_MACS = 90
+"""Per sample of an unbounded baked pass, the larger of its two branches: s (1), the interval's two edges
+(edgeAt: 6 each), the midpoint (4), its contracted grid point (sceneUnit: 20), the voxel index (3), then
+either compositing (the voxel's length from its centre 10, the opacity's exponent 4, the composite 6: 20) or
+the skip (the interval's two ends contracted, 40, their max-norm difference 3, the skip 4: 47)."""
+
+
+def baked_cost(m: dict, spp: float, hits: float = 0.0, iterations: float | None = None) -> dict:
     """Per pixel of a baked bundle at ``spp`` voxel fetches per pixel, ``hits`` of them in occupied voxels: one
-    RGBA8UI texel per sample, and where the bundle has field.sheen one more per occupied sample; no MLP."""
+    texel per sample (RGBA8UI, or RGBA16UI with the voxel's sheen beside it where the bundle has field.sheen,
+    whose arithmetic each occupied sample adds); no MLP. An
+    unbounded march also steps outside the grid's box, fetching nothing: ``iterations`` counts those too
+    (the reference's ``iterations_per_ray``; ``spp`` where None)."""
     sheen = hits if "sheen" in m["field"] else 0.0
-    return {"fetches": spp + sheen, "macs": BAKED_RAY_MACS + BAKED_STEP_MACS * spp + BAKED_SHEEN_MACS * sheen,
-            "policy_weight_reads": 0}
+    ray, step = ((BAKED_UNBOUNDED_RAY_MACS, BAKED_UNBOUNDED_STEP_MACS) if m["scene"].get("unbounded")
+                 else (BAKED_RAY_MACS, BAKED_STEP_MACS))
+    steps = spp if iterations is None else iterations
+    return {"fetches": spp, "macs": ray + step * steps + BAKED_SHEEN_MACS * sheen, "policy_weight_reads": 0}

@@ -10,10 +10,11 @@ from ppo_nerf.cli import main
 from ppo_nerf.eval.metrics import psnr
 from ppo_nerf.eval.render import render_view, single_camera
 from ppo_nerf.pipeline import load_run
-from ppo_nerf.web.bake import BakeConfig, chebyshev_distance, fit_colour, sheen_codes, sheen_values, view_directions, \
-    voxel_size
-from ppo_nerf.web.baked_bundle import BakedScene, export_baked_run, load_baked
-from ppo_nerf.web.baked_render import march, render_baked
+from ppo_nerf.data.cameras import camera_rays
+from ppo_nerf.web.bake import BakeConfig, chebyshev_distance, fit_colour, lattice_lengths, sheen_codes, sheen_values, \
+    view_directions, voxel_size
+from ppo_nerf.web.baked_bundle import BakedScene, export_baked_run, load_baked, unbounded_max_steps
+from ppo_nerf.web.baked_render import march, march_unbounded, render_baked
 from ppo_nerf.web.bundle import BundleError, check_bundle, load_bundle, read_manifest, read_tensors
 
 RES = 32
@@ -143,19 +144,19 @@ def test_fit_colour_recovers_a_sheen():
 
 
 def test_a_zero_sheen_renders_the_diffuse_march(baked):
-    """k = 0 everywhere renders what the same voxels render without the sheen; the sheen's fetches are one
-    per occupied sample on top of the voxels'."""
+    """k = 0 everywhere renders what the same voxels render without the sheen; the occupied samples (those that
+    read the sheen) are a part of the samples."""
     m, scene = load_baked(baked)
     cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 24, 20, m["camera"]["fov_x"])
     with_sheen = render_baked(scene, cam, 0)
-    extra = with_sheen["fetches_per_ray"] - with_sheen["samples_per_ray"]
-    assert float(extra.sum()) > 0 and bool((extra <= with_sheen["samples_per_ray"]).all())
+    hits = with_sheen["hits_per_ray"]
+    assert float(hits.sum()) > 0 and bool((hits <= with_sheen["samples_per_ray"]).all())
     scene.sheen = torch.zeros_like(scene.sheen)
     zero = render_baked(scene, cam, 0)
     scene.sheen = None
     plain = render_baked(scene, cam, 0)
     assert torch.allclose(zero["rgb"], plain["rgb"], atol=1e-6)
-    assert torch.equal(plain["fetches_per_ray"], plain["samples_per_ray"])
+    assert torch.equal(plain["hits_per_ray"], with_sheen["hits_per_ray"])
     assert not torch.allclose(with_sheen["rgb"], plain["rgb"], atol=1e-3)
 
 
@@ -245,6 +246,17 @@ def test_cli_export_baked(tiny_ppo_run, tmp_path, capsys):
                  "--bake-resolution", "16"]) == 0
     assert "(u8)" in capsys.readouterr().out
     assert read_manifest(tmp_path / "b")["field"]["resolution"] == 16
+    assert main(["export", "--run", str(tiny_ppo_run), "--output", str(tmp_path / "c"), "--format", "baked",
+                 "--bake-resolution", "16", "--bake-colour", "diffuse", "--bake-min-code", "4",
+                 "--early-termination", "0.001"]) == 0
+    m = read_manifest(tmp_path / "c")
+    assert "sheen" not in m["field"] and m["field"]["min_code"] == 4 and m["sampler"]["early_termination"] == 0.001
+    assert read_manifest(tmp_path / "b")["sampler"]["early_termination"] == BakeConfig().early_termination
+    capsys.readouterr()
+    assert main(["export", "--run", str(tiny_ppo_run), "--output", str(tmp_path / "d"), "--format", "baked",
+                 "--bake-min-code", "300"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--bake-min-code 300" in err and "Traceback" not in err
 
 
 def test_view_run_format_baked_exports_once(tiny_ppo_run, tmp_path):
@@ -264,3 +276,100 @@ def test_view_run_format_baked_exports_once(tiny_ppo_run, tmp_path):
     bundle_for_run(run, quiet=True, kind="baked", bake=BakeConfig(resolution=16))
     assert "dims" in read_manifest(b)["field"]
     assert read_manifest(bundle_for_run(run, quiet=True)).get("kind", "neural") == "neural"
+
+
+# ---------------------------------------------------------------- unbounded scenes: the contracted lattice
+@pytest.fixture(scope="module")
+def baked_room(tiny_environment_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("baked_room") / "bundle"
+    export_baked_run(tiny_environment_run, out, BakeConfig(resolution=RES))
+    return out
+
+
+def test_an_unbounded_bake_is_the_contracted_lattice(baked_room, tiny_environment_run):
+    """The room's grid covers part of the grids' [0, 1]^3 (contracted space), with the thickness table in
+    place of the alpha table, and each occupied voxel's opacity is the field's over that voxel's own world
+    length, to half a step of 8 bits."""
+    m, scene = load_baked(baked_room)
+    f = m["field"]
+    assert m["scene"]["unbounded"] and scene.unbounded and "thickness" in f and "alpha" not in f
+    lo, hi = f["box"]
+    assert all(0.0 <= a < b <= 1.0 for a, b in zip(lo, hi))
+    assert torch.allclose(torch.tensor(lo, dtype=torch.float64), torch.tensor(f["first"], dtype=torch.float64) / RES)
+    _, model, _, _ = load_run(tiny_environment_run, torch.device("cpu"))
+    v = scene.voxels.view(*f["dims"], 4)
+    local = torch.nonzero(v[..., 3] > 0)
+    assert len(local) > 0
+    local = local[torch.randperm(len(local), generator=torch.Generator().manual_seed(0))[:300]]
+    unit = ((local + torch.tensor(f["first"])).float() + 0.5) / RES
+    with torch.no_grad():
+        sigma = model.field.density(model.space.from_unit(unit))
+    h = lattice_lengths(float(model.space.half), unit, RES)
+    assert float(h.min()) == pytest.approx(f["voxel_size"], rel=1e-5) or float(h.min()) > f["voxel_size"]
+    a = v[local[:, 0], local[:, 1], local[:, 2], 3].float() / 255
+    assert (a - (1 - torch.exp(-sigma * h))).abs().max() <= 0.5 / 255 + 1e-4
+    assert torch.allclose(scene.alpha[1:255], -torch.log1p(-torch.arange(1, 255) / 255.0), rtol=1e-5)
+
+
+def test_lattice_lengths_follow_the_contraction():
+    """Inside the box a voxel is 4 half-sizes / R long; beyond it, as long as the world span of one voxel along
+    a radial line (the contraction's stretch, |x_n|^2 at the centre)."""
+    from ppo_nerf.space import uncontract
+
+    r, half = 64, 1.5
+    inner = lattice_lengths(half, torch.tensor([[0.5, 0.5, 0.5], [0.3, 0.7, 0.6]]), r)
+    assert torch.allclose(inner, torch.full((2,), half * 4 / r))
+    u = torch.tensor([[0.9, 0.5, 0.5]], dtype=torch.float64)
+    du = torch.tensor([[0.5 / r, 0.0, 0.0]], dtype=torch.float64)
+    span = half * (uncontract(4 * (u + du) - 2) - uncontract(4 * (u - du) - 2)).norm(dim=-1)
+    assert float(lattice_lengths(half, u, r)) == pytest.approx(float(span), rel=1e-2)
+
+
+def _shell_scene(baked_room, r: int = 64) -> BakedScene:
+    """A synthetic unbounded grid on the room bundle's camera: a wall where the contracted max norm is 1.75
+    to 1.95 (in the shell, beyond the camera, as a room's walls are) and a block in the middle, empty space
+    between (the tiny run's own field is fog everywhere after 40 steps, so there is nothing to skip)."""
+    m, scene = load_baked(baked_room)
+    u = (torch.stack(torch.meshgrid(*[torch.arange(r)] * 3, indexing="ij"), -1).float() + 0.5) / r
+    radius = (4 * u - 2).abs().amax(-1)
+    occupied = ((radius >= 1.75) & (radius <= 1.95)) | ((u - 0.5).abs().amax(-1) < 0.06)
+    g = torch.Generator().manual_seed(0)
+    voxels = torch.randint(0, 256, (r, r, r, 4), generator=g, dtype=torch.uint8)
+    voxels[..., 3] = torch.where(occupied, torch.tensor(250, dtype=torch.uint8), torch.tensor(0, dtype=torch.uint8))
+    voxels[..., 0] = torch.where(occupied, voxels[..., 0], chebyshev_distance(occupied))
+    sheen = torch.randint(96, 160, (r, r, r, 4), generator=g, dtype=torch.uint8)
+    step = 4.0 / r / 2
+    field = {**m["field"], "resolution": r, "dims": [r] * 3, "first": [0, 0, 0], "box": [[0.0] * 3, [1.0] * 3],
+             "voxels": "v", "sheen": "s", "thickness": "a"}
+    sampler = {**m["sampler"], "step": step, "max_steps": unbounded_max_steps(step)}
+    return BakedScene({**m, "field": field, "sampler": sampler},
+                      {"v": voxels.numpy(), "s": sheen.numpy(), "a": scene.alpha.numpy()})
+
+
+def test_unbounded_skipping_renders_what_stepping_renders(baked_room):
+    """The skips of the unbounded march (a local estimate) against a march through every sample, on a grid
+    with walls in the contracted shell and empty space to skip."""
+    m, _ = load_baked(baked_room)
+    scene = _shell_scene(baked_room)
+    cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 32, 24, m["camera"]["fov_x"])
+    o, d = camera_rays(cam, 0)
+    fast = march_unbounded(scene, o, d)
+    plain = march_unbounded(scene, o, d, skip=False)
+    value = float(psnr(fast["rgb"], plain["rgb"]))
+    print(f"unbounded: skipping vs stepping {value:.2f} dB, {fast['samples'].float().mean():.1f} vs "
+          f"{plain['samples'].float().mean():.1f} fetches per ray")
+    assert float(plain["opacity"].min()) > 0.99  # every ray meets the wall
+    assert value >= 40.0
+    assert fast["samples"].float().mean() < 0.5 * plain["samples"].float().mean()
+
+
+def test_unbounded_baked_render_is_close_to_the_field(baked_room, tiny_environment_run):
+    m, scene = load_baked(baked_room)
+    cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 32, 32, m["camera"]["fov_x"])
+    ours = render_baked(scene, cam, 0)
+    _, model, _, _ = load_run(tiny_environment_run, torch.device("cpu"))
+    ref = render_view(model, cam, 0, model.space, scene.background)["rgb"]
+    value = float(psnr(ours["rgb"], ref))
+    print(f"unbounded baked vs field {value:.2f} dB, {ours['samples_per_ray'].mean():.1f} fetches per pixel")
+    assert value >= 20.0
+    assert float(ours["opacity"].min()) > 0.9  # the room is opaque at every pixel

@@ -43,6 +43,13 @@ def baked_diffuse(tiny_ppo_run, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def baked_room(tiny_environment_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("baked_view_room") / "bundle"
+    export_baked_run(tiny_environment_run, out, BakeConfig(resolution=32))
+    return out
+
+
+@pytest.fixture(scope="module")
 def browser():
     with open_browser() as b:
         yield b
@@ -63,10 +70,13 @@ def frame(browser, bundle, **extra):
     return state, img
 
 
-@pytest.mark.parametrize("colour", ["sh1-grey", "diffuse"])
-def test_browser_matches_the_baked_reference(baked, baked_diffuse, browser, colour):
-    bundle = baked if colour == "sh1-grey" else baked_diffuse
-    assert ("sheen" in read_manifest(bundle)["field"]) == (colour == "sh1-grey")
+@pytest.mark.parametrize("colour", ["sh1-grey", "diffuse", "room"])
+def test_browser_matches_the_baked_reference(baked, baked_diffuse, baked_room, browser, colour):
+    """On lego-like bounded bundles of each colour rule, and on an unbounded one (the room: its contracted
+    lattice and the skipping march)."""
+    bundle = {"sh1-grey": baked, "diffuse": baked_diffuse, "room": baked_room}[colour]
+    assert ("sheen" in read_manifest(bundle)["field"]) == (colour != "diffuse")
+    assert read_manifest(bundle)["scene"]["unbounded"] == (colour == "room")
     state, img = frame(browser, bundle)
     assert state["sampler"] == "baked" and (state["width"], state["height"]) == FRAME
     m, scene = load_baked(bundle)

@@ -199,8 +199,9 @@ def _add_export(sub) -> None:
     s = sub.add_parser("export", help="write a web bundle (manifest.json, weights.bin, viewer) for a run")
     s.add_argument("--run", required=True, help="run folder (a hash-grid preset)")
     s.add_argument("--output", required=True, help="bundle folder to write (new, empty or an older bundle)")
-    s.add_argument("--early-termination", type=float, default=1e-4,
-                   help="the viewer stops a ray when its transmittance falls below this (0: never)")
+    s.add_argument("--early-termination", type=float, default=None,
+                   help="the viewer stops a ray when its transmittance falls below this (0: never; default 1e-4, "
+                        "baked 1e-2: docs/web.md)")
     s.add_argument("--precision", choices=("q8", "f16"), default="q8",
                    help="q8 (default): 8-bit hash table with per-level scales, a third of the bytes; "
                         "f16: every weight float16, exact")
@@ -214,7 +215,10 @@ def _add_export(sub) -> None:
                         "occupied part of that lattice")
     s.add_argument("--bake-colour", choices=("sh1-grey", "diffuse"), default=None,
                    help="a baked voxel's colour: sh1-grey (default), a colour plus a view-dependent sheen shared by "
-                        "the channels, one texel fetch more per occupied sample; diffuse: the colour alone")
+                        "the channels (8 bytes a voxel, one texel); diffuse: the colour alone (4 bytes)")
+    s.add_argument("--bake-min-code", type=_positive_int, default=None,
+                   help="voxels whose opacity code (1..255) is below this are baked empty (default: 1 for a bounded "
+                        "scene, 16 for an unbounded one, whose fog would stop the empty-space jumps)")
     s.add_argument("--device", default="auto", help=DEVICE_HELP + ": where the field runs to bake it (--format "
                    "baked); the neural format only reads and quantizes the weights, on the CPU")
     s.set_defaults(func=cmd_export)

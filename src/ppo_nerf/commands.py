@@ -200,22 +200,27 @@ def cmd_train(args) -> int:
 
 def cmd_export(args) -> int:
     from ppo_nerf.pipeline import resolve_device
-    from ppo_nerf.web.export import export_run, format_summary
+    from ppo_nerf.web.export import DEFAULT_EARLY_TERMINATION, export_run, format_summary
 
     device = resolve_device(getattr(args, "device", "auto"))
     if args.format == "baked":
         from ppo_nerf.web.bake import BakeConfig
         from ppo_nerf.web.baked_bundle import export_baked_run
 
-        cfg = BakeConfig(early_termination=args.early_termination)
+        cfg = BakeConfig()
+        if args.early_termination is not None:
+            cfg = dataclasses.replace(cfg, early_termination=args.early_termination)
         if args.bake_resolution is not None:
             cfg = dataclasses.replace(cfg, resolution=args.bake_resolution)
         if args.bake_colour is not None:
             cfg = dataclasses.replace(cfg, colour=args.bake_colour)
+        if args.bake_min_code is not None:
+            cfg = dataclasses.replace(cfg, min_code=args.bake_min_code)
         print(format_summary(export_baked_run(Path(args.run), Path(args.output), cfg, args.include_source,
                                               device=device)))
         return 0
-    print(format_summary(export_run(Path(args.run), Path(args.output), early_termination=args.early_termination,
+    et = DEFAULT_EARLY_TERMINATION if args.early_termination is None else args.early_termination
+    print(format_summary(export_run(Path(args.run), Path(args.output), early_termination=et,
                                     precision=args.precision, include_source=args.include_source)))
     return 0
 
@@ -300,7 +305,7 @@ def cmd_demo(args) -> int:
     bundle = None
     if cfg.model.field_type == "ngp":
         print("[5/5] exporting the web bundle")
-        from ppo_nerf.web.export import export_run, format_summary
+        from ppo_nerf.web.export import DEFAULT_EARLY_TERMINATION, export_run, format_summary
 
         bundle = run / "bundle"
         print(format_summary(export_run(run, bundle)))

@@ -1,25 +1,31 @@
 """``ppo-nerf export --format baked``: the trained field sampled once into a voxel grid the viewer reads with
-one texel fetch per sample (two where it is occupied, for the view-dependent colour) and no field arithmetic
-(a PlenOctree-style baked grid; docs/web.md says why this one).
+one texel fetch per sample and no field arithmetic (a PlenOctree-style baked grid; docs/web.md says why this
+one).
 
-Voxels have the sides of a ``resolution``^3 lattice over the scene box (bounded scenes only, so far), but the
-grid keeps only the lattice's smallest box that holds every occupied voxel: (nx, ny, nz) voxels, one RGBA8
-texel each, i along x, k along z (flat index ``(i ny + j) nz + k``). The object's own box, not the scene's,
-so the same texture memory buys finer voxels:
+Voxels have the sides of a ``resolution``^3 lattice over the scene box (an unbounded scene: over the grids'
+[0, 1]^3, the contracted space of ``ppo_nerf/space.py``, where the inner box takes the middle half), but the grid
+keeps only the lattice's smallest box that holds every occupied voxel: (nx, ny, nz) voxels, one RGBA8 texel each,
+i along x, k along z (flat index ``(i ny + j) nz + k``). The object's own box, not the scene's, so the same
+texture memory buys finer voxels:
 
-- an occupied voxel: a = q in 1..255, its opacity over one voxel's length, ``1 - exp(-sigma h)``, times 255;
+- an occupied voxel: a = q in 1..255, its opacity over one voxel's length h, ``1 - exp(-sigma h)``, times 255
+  (unbounded: h the voxel's world length where it is, :func:`lattice_lengths`, which grows as the contraction
+  shrinks space);
   rgb its colour, fitted to the field's colours at its centre seen from the training cameras (or a Fibonacci
   sphere where the run has none), each weighted by how squarely it faces the surface (the density's
   gradient): a direction from behind the surface was never trained, and its colour is anything. With
   ``colour = "sh1-grey"`` (the default) the colour follows the view: ``rgb + k . d`` for the ray's unit
   direction d, k (3) shared by the three channels (a white sheen: the degree-1 spherical harmonics with one
-  set of coefficients), stored in a second texel of ``baked.sheen``; with ``"diffuse"``, rgb alone (the
-  weighted mean);
+  set of coefficients), stored in ``baked.sheen`` (the viewer packs it beside the voxel, one RGBA16UI texel);
+  with ``"diffuse"``, rgb alone (the weighted mean);
 - an empty voxel (a = 0): r = D, the Chebyshev distance in voxels to the nearest occupied one (capped at
   255), so a ray skips the (2D - 1)^3 voxels around it that are all empty in one step.
 
 ``baked.alpha`` holds each q's opacity over one marching step (float32, 256 entries): the viewer and the
 PyTorch reference (``web/baked_render.py``) read the same numbers, so the step length is no float to agree on.
+An unbounded bundle's steps vary along the ray, so it holds ``baked.thickness`` instead: each q's optical
+thickness over its voxel's length, ``-log(1 - q / 255)``, and a step of length dt through a voxel of length h
+has the opacity ``1 - exp(-thickness[q] dt / h)``.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ BAKED_KIND = "baked"
 """``manifest["kind"]`` of a baked bundle (a neural one says "neural", or nothing: bundles before the key)."""
 VOXELS = "baked.voxels"
 ALPHA = "baked.alpha"
+THICKNESS = "baked.thickness"
 SHEEN = "baked.sheen"
 """uint8 (nx, ny, nz, 4): an occupied voxel's k as ``128 + round(127 k / sheen_scale)`` in its first three
 bytes (the fourth is 0, as are the empty voxels': never read)."""
@@ -66,16 +73,36 @@ class BakeConfig:
     order (a Fibonacci sphere of this many where the run records no cameras)."""
     colour: str = "sh1-grey"
     """How a voxel's colour follows the view: "sh1-grey" (default), a base colour plus k . d with k shared by
-    the channels (one texel fetch more per occupied sample; 0.5 dB from the field's own colour on lego where
-    the diffuse mean costs 1.9, docs/benchmarks.md), or "diffuse", the weighted mean alone."""
+    the channels (8 bytes a voxel instead of 4, in the same one texel fetch; 0.89 dB below the field on lego
+    where the diffuse mean is 2.21 below, docs/benchmarks.md), or "diffuse", the weighted mean alone."""
     supersample: int = 1
     """Density points per voxel side, averaged (a box-filtered density, so that thin parts are not missed
     between centres). 1, the centre alone, is as good on lego at 256: 0.04 dB closer to the photos and
     0.15 dB closer to the field than 2 (docs/benchmarks.md)."""
-    early_termination: float = 1e-4
-    """Transmittance below which the viewer stops a ray."""
+    min_code: Optional[int] = None
+    """Voxels whose opacity code (255 times the opacity over the voxel) is below this are baked empty; None: 1
+    for a bounded scene, UNBOUNDED_MIN_CODE for an unbounded one. A capture's faint fog stops the distance
+    field's jumps and costs samples, not colour; an object's thin parts, a voxel's fraction, are faint too, and
+    lego loses 0.7 dB at 16 (docs/benchmarks.md)."""
+    early_termination: float = 1e-2
+    """Transmittance below which the viewer stops a ray: what is left behind it is at most 1 % of the pixel;
+    1e-2 takes 12 % fewer samples than 1e-3 on the room for 0.01 dB (docs/benchmarks.md)."""
     chunk: int = 1 << 16
     """Points per field evaluation while baking."""
+
+
+UNBOUNDED_MIN_CODE = 16
+"""The default min_code of an unbounded scene: on the room, 16 takes 12 % fewer samples than 8 for 0.09 dB, and
+8 costs nothing against 1 (docs/benchmarks.md)."""
+
+
+def min_code(model: NGPModel, cfg: BakeConfig) -> int:
+    """The smallest opacity code baked as occupied (BakeConfig.min_code, or its default for the scene)."""
+    if cfg.min_code is not None:
+        if not 1 <= int(cfg.min_code) <= 255:
+            raise PPONeRFError(f"--bake-min-code {cfg.min_code}: an opacity code is 1 to 255")
+        return int(cfg.min_code)
+    return UNBOUNDED_MIN_CODE if model.space.unbounded else 1
 
 
 def fibonacci_directions(n: int) -> torch.Tensor:
@@ -88,12 +115,28 @@ def fibonacci_directions(n: int) -> torch.Tensor:
 
 
 def voxel_size(model: NGPModel, resolution: int) -> float:
-    """The length of a voxel's smallest side in world units."""
+    """The length of a voxel's smallest side in world units (unbounded: in the inner box, where it is least)."""
+    if model.space.unbounded:
+        return float(model.space.half) * 4.0 / resolution  # the grids' [0, 1] spans [-2, 2] half-sizes
     return float((model.space.aabb[1] - model.space.aabb[0]).float().min()) / resolution
 
 
 def step_length(model: NGPModel, cfg: BakeConfig) -> float:
+    """The marching step: world units (bounded), or units of the contracted layout's s (unbounded: half-sizes
+    inside the box, where a step is the same fraction of a voxel)."""
+    if model.space.unbounded:
+        return float(np.float32(4.0 / cfg.resolution / cfg.samples_per_voxel))
     return float(np.float32(voxel_size(model, cfg.resolution) / cfg.samples_per_voxel))
+
+
+def lattice_lengths(half: float, unit: torch.Tensor, resolution: int) -> torch.Tensor:
+    """The world length h (N,) of an unbounded lattice's voxels at grid coordinates ``unit`` (N, 3): the inner
+    box's voxel length times the contraction's stretch, |x_n|^2 with |x_n| the max norm in box units (at least 1),
+    from the max norm m of the contracted point: |x_n| = 1 / (2 - m). The viewer computes the same from the
+    voxel's centre."""
+    m = (4.0 * unit - 2.0).abs().amax(-1)
+    n = 1.0 / (2.0 - m.clamp(1.0, 2.0 - 1e-6))
+    return half * 4.0 / resolution * n * n
 
 
 def _candidates(model: NGPModel, r: int) -> torch.Tensor:
@@ -214,6 +257,14 @@ def chebyshev_distance(occupied: torch.Tensor, cap: int = MAX_DISTANCE) -> torch
     return dist.to(torch.uint8)
 
 
+def thickness_table() -> np.ndarray:
+    """float32 (256,): the optical thickness over its voxel of a voxel whose opacity over it is q / 255 (q = 255:
+    that of half a code below it, as the quantization rounded)."""
+    q = np.arange(256, dtype=np.float64) / 255.0
+    q[255] = 254.5 / 255.0
+    return (-np.log1p(-q)).astype(np.float32)
+
+
 def alpha_table(step: float, voxel: float) -> np.ndarray:
     """float32 (256,): the opacity over one step of a voxel whose opacity over its side is q / 255."""
     q = np.arange(256, dtype=np.float64) / 255.0
@@ -228,11 +279,11 @@ class BakedGrid:
     """What :func:`bake` makes: the voxels of the occupied box and what places them in the world."""
 
     voxels: np.ndarray  # (nx, ny, nz, 4) uint8
-    alpha: np.ndarray  # (256,) float32: each q's opacity over one marching step
+    alpha: np.ndarray  # (256,) float32: each q's opacity over one marching step (unbounded: its thickness)
     sheen: Optional[np.ndarray]  # (nx, ny, nz, 4) uint8: SHEEN's codes, or None (colour "diffuse")
     sheen_scale: float  # the codes' scale (0 without them)
     first: tuple[int, int, int]  # the box's first voxel on the resolution^3 lattice of the scene box
-    box: tuple[list[float], list[float]]  # the box in world units: lo, hi (x, y, z)
+    box: tuple[list[float], list[float]]  # the box in world units (unbounded: grid units): lo, hi (x, y, z)
 
 
 def occupied_box(ijk: torch.Tensor, r: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -249,15 +300,15 @@ def bake(model: NGPModel, cfg: BakeConfig, cameras: Optional[torch.Tensor] = Non
     """The baked grid of ``model``; ``cameras`` (C, 3): the training cameras' world positions, if known."""
     if cfg.colour not in COLOURS:
         raise PPONeRFError(f"--colour {cfg.colour}: not one of {', '.join(COLOURS)}")
-    if model.space.unbounded:
-        raise PPONeRFError("--format baked: unbounded scenes are not baked yet (export the neural bundle: --format neural)")
     model = model.eval()
     r = cfg.resolution
     h = voxel_size(model, r)
     flat = _candidates(model, r)
     sigma = _density(model, flat, cfg)
+    if model.space.unbounded:  # each voxel's own world length
+        h = lattice_lengths(float(model.space.half), _unit_points(flat, r, torch.full((3,), 0.5)), r)
     q = torch.round(alpha_from_density(sigma, h).clamp(0, 1) * 255.0).to(torch.uint8)
-    keep = q > 0
+    keep = q >= min_code(model, cfg)
     flat, q = flat[keep], q[keep]
     base, k = _colour(model, flat, cfg, cameras)
     rgb = torch.round(base.clamp(0, 1) * 255.0).to(torch.uint8)
@@ -278,8 +329,13 @@ def bake(model: NGPModel, cfg: BakeConfig, cameras: Optional[torch.Tensor] = Non
         sheen = torch.zeros(nx * ny * nz, 4, dtype=torch.uint8)
         sheen[at, :3] = codes
         sheen = sheen.view(nx, ny, nz, 4).numpy()
-    lo, hi = model.space.aabb.detach().cpu().double()
+    if model.space.unbounded:
+        lo, hi = torch.zeros(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64)
+        table = thickness_table()
+    else:
+        lo, hi = model.space.aabb.detach().cpu().double()
+        table = alpha_table(step_length(model, cfg), h)
     side = (hi - lo) / r
     box = ((lo + first.double() * side).tolist(), (lo + (first + size).double() * side).tolist())
-    return BakedGrid(voxels=voxels.view(nx, ny, nz, 4).numpy(), alpha=alpha_table(step_length(model, cfg), h),
+    return BakedGrid(voxels=voxels.view(nx, ny, nz, 4).numpy(), alpha=table,
                      sheen=sheen, sheen_scale=scale, first=tuple(first.tolist()), box=box)

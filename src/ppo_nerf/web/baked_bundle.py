@@ -11,9 +11,10 @@ lattice ``t_i = near + (i + 0.5) step``; each reads the voxel containing it (nea
 - empty (a = 0, r = D): the voxels within D - 1 of it are all empty, so jump to the first lattice sample past
   the ray's exit from that box (at least i + 1).
 
-It stops at ``far``, below the transmittance ``early_termination``, or after ``max_steps`` fetches. Samples per
-pixel counts the voxel fetches (empty ones included); the sheen's fetches are one more per occupied sample, and
-the reference counts them apart (``fetches``): the texel budget pays for both.
+It stops at ``far``, below the transmittance ``early_termination``, or after ``max_steps`` fetches. An unbounded
+scene's march runs on the contracted lattice instead (``web/baked_render.py``'s ``march_unbounded``). Samples per
+pixel counts the voxel fetches (empty ones included): that is what the texel budget pays for. The viewer packs
+a voxel and its sheen into one RGBA16UI texel (8 bytes), so the sheen costs no fetch of its own.
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ from ppo_nerf import __version__
 from ppo_nerf.files import atomic_write_bytes
 from ppo_nerf.models import NGPModel
 
-from .bake import ALPHA, BAKED_KIND, SHEEN, VOXELS, BakeConfig, bake, sheen_values, step_length, voxel_size
+from .bake import ALPHA, BAKED_KIND, SHEEN, THICKNESS, VOXELS, BakeConfig, bake, min_code, sheen_values, \
+    step_length, voxel_size
 from .bundle import BundleError, read_tensors
 from .export import FORMAT, FORMAT_VERSION, ExportSummary, _camera_section, _check_output, _scene_section, _Writer, \
     copy_viewer
@@ -41,20 +43,26 @@ def baked_sections(model: NGPModel, cfg: BakeConfig, w: _Writer,
                    cameras: Optional[torch.Tensor] = None) -> tuple[dict, dict]:
     """The manifest's ``field`` and ``sampler`` sections of a baked bundle, its tensors added to ``w``."""
     grid = bake(model, cfg, cameras)
+    unbounded = bool(model.space.unbounded)
+    table = THICKNESS if unbounded else ALPHA
     w.add(VOXELS, grid.voxels)
-    w.add(ALPHA, grid.alpha)
+    w.add(table, grid.alpha)
     if grid.sheen is not None:
         w.add(SHEEN, grid.sheen)
     r = cfg.resolution
     dims = list(grid.voxels.shape[:3])
     step = step_length(model, cfg)
     field = {"type": BAKED_KIND, "resolution": r, "dims": dims, "first": list(grid.first),
-             "box": [list(grid.box[0]), list(grid.box[1])], "voxels": VOXELS, "alpha": ALPHA,
+             "box": [list(grid.box[0]), list(grid.box[1])], "voxels": VOXELS,
+             **({"thickness": THICKNESS} if unbounded else {"alpha": ALPHA}),
              "voxel_size": voxel_size(model, r), "directions": cfg.directions, "supersample": cfg.supersample,
+             "min_code": min_code(model, cfg),
              "layout": "uint8 (nx, ny, nz, 4) = dims, flat index (i ny + j) nz + k, i along x, over box (the "
-                       "occupied part of a resolution^3 lattice of the scene box, from its voxel first); a > 0: rgb "
-                       "colour, a = 255 (1 - exp(-sigma voxel_size)); a = 0: r = Chebyshev distance in voxels to an "
-                       "occupied one",
+                       "occupied part of a resolution^3 lattice of the scene box, from its voxel first"
+                       + ("; unbounded: of the grids' [0, 1]^3, the contracted space, and box in its units" if unbounded
+                          else "") + "); a > 0: rgb colour, a = 255 (1 - exp(-sigma h)), h = voxel_size"
+                       + (" times the contraction's stretch at the voxel centre (web/bake.py lattice_lengths)"
+                          if unbounded else "") + "; a = 0: r = Chebyshev distance in voxels to an occupied one",
              "colour": ("rgb + k . d, k from sheen, " if grid.sheen is not None else "rgb, ")
                        + "fitted by least squares to the field's colours at the voxel centre seen from "
                        + ("the training cameras" if cameras is not None and len(cameras) else "a Fibonacci sphere")
@@ -64,11 +72,15 @@ def baked_sections(model: NGPModel, cfg: BakeConfig, w: _Writer,
                       "sheen_layout": "uint8 (nx, ny, nz, 4) as voxels; an occupied voxel's k = (byte - 128) / 127 "
                                       "sheen_scale in its first three bytes, the colour rgb / 255 + k . d, d the ray's "
                                       "unit direction, clamped to [0, 1]"})
-    sampler = {"kind": BAKED_KIND, "modes": [BAKED_KIND], "step": step, "max_steps": max_steps(grid.box, step),
+    steps = unbounded_max_steps(step) if unbounded else max_steps(grid.box, step)
+    sampler = {"kind": BAKED_KIND, "modes": [BAKED_KIND], "step": step, "max_steps": steps,
                "early_termination": cfg.early_termination, "n_bins": 255,
                "occupied_fraction": float((grid.voxels[..., 3] > 0).mean()),  # of the box's voxels
-               "march": "t_i = near + (i + 0.5) step; occupied: composite alpha[a]; empty: jump past the box of "
-                        "voxels within D - 1 (web/baked_bundle.py)"}
+               "march": ("s_i = i step in the contracted layout's measure (scene.bins), the sample at the middle of "
+                         "[t(s_i), t(s_i + step)]; occupied: composite 1 - exp(-thickness[a] dt / h); empty: skip "
+                         "SKIP_SAFETY (D - 1) voxels at the contracted point's speed" if unbounded else
+                         "t_i = near + (i + 0.5) step; occupied: composite alpha[a]; empty: jump past the box of "
+                         "voxels within D - 1") + " (web/baked_bundle.py)"}
     return field, sampler
 
 
@@ -76,6 +88,12 @@ def max_steps(box, step: float) -> int:
     """Fetches a ray may take: every lattice sample along the box's diagonal (an upper bound, for the loop)."""
     diagonal = math.dist(box[0], box[1])
     return int(math.ceil(diagonal / step)) + 2
+
+
+def unbounded_max_steps(step: float) -> int:
+    """Samples an unbounded ray may take: its span in the contracted layout is below 1 before the box, the box's
+    diagonal (at most 2 sqrt 3 half-sizes) through it, and 1 after it."""
+    return int(math.ceil((2.0 + 2.0 * math.sqrt(3.0)) / step)) + 2
 
 
 def export_baked(model: NGPModel, info: dict, background, output: Path, step: int, source: dict,
@@ -102,8 +120,7 @@ def export_baked(model: NGPModel, info: dict, background, output: Path, step: in
     total = sum(p.stat().st_size for p in output.iterdir() if p.is_file() and not p.name.startswith("."))
     return ExportSummary(bundle=str(output), total_bytes=total, weights_bytes=len(blob),
                          weights_gzip_bytes=len(gzip.compress(blob, 6)),
-                         parts={"voxels": w.tensors[VOXELS]["nbytes"], "alpha": w.tensors[ALPHA]["nbytes"],
-                                **({"sheen": w.tensors[SHEEN]["nbytes"]} if SHEEN in w.tensors else {})},
+                         parts={name.split(".", 1)[1]: t["nbytes"] for name, t in w.tensors.items()},
                          modes=[BAKED_KIND], step=int(step), precision="u8")
 
 
@@ -113,11 +130,13 @@ class BakedScene:
     def __init__(self, manifest: dict, tensors: dict):
         f, s = manifest["field"], manifest["sampler"]
         dims = [int(n) for n in f["dims"]]
+        self.unbounded = bool(manifest["scene"].get("unbounded", False))
+        table = "thickness" if self.unbounded else "alpha"
         v = tensors.get(f.get("voxels"))
-        a = tensors.get(f.get("alpha"))
+        a = tensors.get(f.get(table))
         if v is None or a is None or v.dtype != np.uint8 or list(v.shape) != [*dims, 4] or a.shape != (256,):
             raise BundleError(f"the baked tensors are not uint8 ({', '.join(map(str, dims))}, 4) voxels and a "
-                              "256-entry alpha table")
+                              f"256-entry {table} table")
         self.sheen = None  # (N, 3) float32 k of each voxel, or None: a diffuse bundle
         if "sheen" in f:
             k = tensors.get(f["sheen"])
@@ -126,8 +145,14 @@ class BakedScene:
             self.sheen = sheen_values(torch.from_numpy(k.reshape(-1, 4)[:, :3].astype(np.int64)), float(f["sheen_scale"]))
         self.dims = torch.tensor(dims, dtype=torch.int64)
         self.voxels = torch.from_numpy(v.reshape(-1, 4).astype(np.int64))
-        self.alpha = torch.from_numpy(a.astype(np.float32))
+        self.alpha = torch.from_numpy(a.astype(np.float32))  # the code's opacity a step (unbounded: thickness)
         self.aabb = torch.tensor(f["box"], dtype=torch.float32)  # the grid's box: where the march runs
+        if self.unbounded:  # the march runs through all of space; the box is in the lattice's grid units
+            from ppo_nerf.space import SceneSpace
+
+            self.space = SceneSpace(torch.tensor(manifest["scene"]["aabb"], dtype=torch.float32), True)
+            self.resolution = int(f["resolution"])
+            self.first = torch.tensor([int(c) for c in f["first"]], dtype=torch.int64)
         self.background = torch.tensor(manifest["scene"]["background"], dtype=torch.float32)
         self.step = float(np.float32(s["step"]))
         self.max_steps = int(s["max_steps"])

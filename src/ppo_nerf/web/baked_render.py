@@ -1,15 +1,28 @@
 """The PyTorch reference renderer of a baked bundle (the march in ``web/baked_bundle.py``'s docstring). All
 rays march together in float32, one lattice sample per iteration, as the viewer's fragment shader does
-per pixel; ``static/baked.js`` is the same code in GLSL, line for line."""
+per pixel; ``static/baked.js`` is the same code in GLSL, line for line.
+
+An unbounded bundle marches the contracted layout of ``ppo_nerf/space.py`` instead (:func:`march_unbounded`):
+the rays' own segments out to the far plane, at equal steps of s, where a voxel of the contracted lattice
+spans about the same number of steps near the box and far out in the shell. An empty voxel cannot be jumped
+past exactly there (the box of empty voxels is curved in world space), so the march skips ahead by the
+distance the contracted point covers, at its speed over this step, in SKIP_SAFETY of the empty voxels around
+it: a local estimate, held by the tests to what a march without skipping renders."""
 
 from __future__ import annotations
 
 import torch
 
 from ppo_nerf.data.cameras import Cameras, camera_rays
+from ppo_nerf.rendering import alpha_from_optical_depth
+from ppo_nerf.space import contracted_edges, contracted_span
 
+from .bake import lattice_lengths
 from .baked_bundle import BakedScene
 
+SKIP_SAFETY = 0.5
+"""The fraction of an empty voxel's free distance (D - 1 voxels) an unbounded march skips, at the contracted
+point's speed over its current step (the speed changes along the skip: this is the margin)."""
 BIG = 1e30
 """The exit distance along an axis the ray does not move along."""
 MAX_LATTICE = 1e7
@@ -39,10 +52,21 @@ def box_exit(scene: BakedScene, o, d, v, dist) -> torch.Tensor:
     return exits.amin(-1)
 
 
+def _colour(scene: BakedScene, texel: torch.Tensor, flat: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
+    """The colour (R, 3) of occupied voxels ``texel`` at flat indices ``flat``, seen along unit directions."""
+    colour = texel[:, :3].float() / 255.0
+    if scene.sheen is None:
+        return colour
+    return (colour + (scene.sheen[flat] * unit).sum(-1, keepdim=True)).clamp(0.0, 1.0)
+
+
 @torch.no_grad()
 def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torch.Tensor]:
-    """rgb (R, 3) on the background, opacity (R,), samples (R,): the voxel fetches each ray made, fetches (R,):
-    those and the sheen's."""
+    """rgb (R, 3) on the background, opacity (R,), samples (R,): the texel fetches each ray made (one a sample:
+    the viewer packs the sheen beside the voxel in one RGBA16UI texel), hits (R,): the occupied ones (each reads
+    and adds the sheen), iterations (R,): the march's steps (an unbounded one's outside the grid fetch nothing)."""
+    if scene.unbounded:
+        return march_unbounded(scene, o, d)
     o, d = o.float(), d.float()
     unit = d / d.norm(dim=-1, keepdim=True)  # GLSL's normalize(d)
     lo, hi = scene.aabb
@@ -70,23 +94,76 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
         alpha = scene.alpha[texel[:, 3]]
         hit = active & occupied
         w = torch.where(hit, T * alpha, torch.zeros_like(T))
-        colour = texel[:, :3].float() / 255.0
-        if scene.sheen is not None:
-            colour = (colour + (scene.sheen[flat] * unit).sum(-1, keepdim=True)).clamp(0.0, 1.0)
-            hits += hit.long()
-        C += w[:, None] * colour
+        hits += hit.long()
+        C += w[:, None] * _colour(scene, texel, flat, unit)
         opacity += w
         T = torch.where(hit, T * (1.0 - alpha), T)
         te = box_exit(scene, o, d, v, texel[:, 0])
         jump = torch.ceil(((te - near) / step - 0.5).clamp(max=MAX_LATTICE)).long()
         i = torch.where(occupied, i + 1, torch.maximum(i + 1, jump))
     rgb = C + (1.0 - opacity)[:, None] * scene.background
-    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "fetches": n + hits}
+    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "hits": hits, "iterations": n}
+
+
+@torch.no_grad()
+def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: bool = True) -> dict[str, torch.Tensor]:
+    """:func:`march` of an unbounded bundle (module docstring); ``skip=False`` steps through every sample (the
+    reference its skipping is held to)."""
+    o, d = o.float(), d.float()
+    unit = d / d.norm(dim=-1, keepdim=True)
+    rays = scene.space.ray_bundle(o, unit)
+    span = contracted_span(rays)
+    ds, r, dims, first = scene.step, scene.resolution, scene.dims, scene.first
+    half = float(scene.space.half)
+    i = torch.zeros(len(o), dtype=torch.int64)
+    T = torch.ones(len(o))
+    C = torch.zeros(len(o), 3)
+    opacity = torch.zeros(len(o))
+    n = torch.zeros(len(o), dtype=torch.int64)
+    hits = torch.zeros(len(o), dtype=torch.int64)
+    iterations = torch.zeros(len(o), dtype=torch.int64)  # with the samples outside the grid's box (no fetch)
+    active = span > 0
+    for _ in range(scene.max_steps):
+        s0 = i.float() * ds
+        active = active & (s0 < span) & (T >= scene.early_termination)
+        if not bool(active.any()):
+            break
+        t = contracted_edges(rays, torch.stack([s0, s0 + ds], -1))  # (R, 2): the sample's interval
+        x = o + unit * (0.5 * (t[:, 0] + t[:, 1]))[:, None]
+        g = (scene.space.to_unit(x) * r).floor().long().clamp(0, r - 1)  # the voxel on the whole lattice
+        v = g - first
+        inside = ((v >= 0) & (v < dims)).all(-1)
+        vc = torch.minimum(v.clamp_min(0), dims - 1)
+        flat = (vc[:, 0] * dims[1] + vc[:, 1]) * dims[2] + vc[:, 2]
+        texel = scene.voxels[flat]
+        iterations += active.long()
+        n += (active & inside).long()
+        q = torch.where(inside, texel[:, 3], torch.zeros_like(texel[:, 3]))
+        occupied = q > 0
+        h = lattice_lengths(half, (g.float() + 0.5) / r, r)
+        alpha = alpha_from_optical_depth(scene.alpha[q] * (t[:, 1] - t[:, 0]) / h)
+        hit = active & occupied
+        w = torch.where(hit, T * alpha, torch.zeros_like(T))
+        hits += hit.long()
+        C += w[:, None] * _colour(scene, texel, flat, unit)
+        opacity += w
+        T = torch.where(hit, T * (1.0 - alpha), T)
+        step = torch.ones_like(i)
+        if skip:
+            # free voxels around: the distance field inside the grid's box, the distance to the box outside it
+            free = torch.where(inside, texel[:, 0], torch.maximum(-v, v - (dims - 1)).amax(-1))
+            ends = scene.space.to_unit(o[:, None, :] + unit[:, None, :] * t[:, :, None])  # (R, 2, 3)
+            moved = (ends[:, 1] - ends[:, 0]).abs().amax(-1).clamp_min(1e-12)  # grid units over this step
+            ahead = (SKIP_SAFETY * (free - 1).float() / r / moved).clamp(max=float(scene.max_steps)).floor().long()
+            step = torch.where(occupied, step, torch.maximum(step, ahead))
+        i = i + step
+    rgb = C + (1.0 - opacity)[:, None] * scene.background
+    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "hits": hits, "iterations": iterations}
 
 
 def render_baked(scene: BakedScene, cameras: Cameras, index: int, chunk: int = 1 << 14) -> dict[str, torch.Tensor]:
     """One camera's image from the baked grid: rgb (H, W, 3), opacity (H, W), samples_per_ray (H, W) (voxel
-    fetches), fetches_per_ray (H, W) (with the sheen's)."""
+    fetches), hits_per_ray (H, W) (the occupied ones), iterations_per_ray (H, W) (the march's steps)."""
     origins, directions = camera_rays(cameras, index)
     parts = [march(scene, origins[a:a + chunk].cpu(), directions[a:a + chunk].cpu())
              for a in range(0, len(origins), chunk)]
@@ -94,4 +171,5 @@ def render_baked(scene: BakedScene, cameras: Cameras, index: int, chunk: int = 1
     return {"rgb": torch.cat([p["rgb"] for p in parts]).view(h, w, 3),
             "opacity": torch.cat([p["opacity"] for p in parts]).view(h, w),
             "samples_per_ray": torch.cat([p["samples"] for p in parts]).view(h, w).float(),
-            "fetches_per_ray": torch.cat([p["fetches"] for p in parts]).view(h, w).float()}
+            "hits_per_ray": torch.cat([p["hits"] for p in parts]).view(h, w).float(),
+            "iterations_per_ray": torch.cat([p["iterations"] for p in parts]).view(h, w).float()}
