@@ -60,6 +60,13 @@ def _colour(scene: BakedScene, texel: torch.Tensor, flat: torch.Tensor, unit: to
     return (colour + (scene.sheen[flat] * unit).sum(-1, keepdim=True)).clamp(0.0, 1.0)
 
 
+def _composite(T, C, opacity, hit, alpha, colour):
+    """Front-to-back compositing of one sample per ray where ``hit`` (R,): transmittance T (R,), colour C (R, 3)
+    and opacity (R,) after a sample of opacity ``alpha`` (R,) and ``colour`` (R, 3)."""
+    w = torch.where(hit, T * alpha, torch.zeros_like(T))
+    return torch.where(hit, T * (1.0 - alpha), T), C + w[:, None] * colour, opacity + w
+
+
 @torch.no_grad()
 def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torch.Tensor]:
     """rgb (R, 3) on the background, opacity (R,), samples (R,): the texel fetches each ray made (one a sample:
@@ -93,11 +100,8 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
         occupied = texel[:, 3] > 0
         alpha = scene.alpha[texel[:, 3]]
         hit = active & occupied
-        w = torch.where(hit, T * alpha, torch.zeros_like(T))
         hits += hit.long()
-        C += w[:, None] * _colour(scene, texel, flat, unit)
-        opacity += w
-        T = torch.where(hit, T * (1.0 - alpha), T)
+        T, C, opacity = _composite(T, C, opacity, hit, alpha, _colour(scene, texel, flat, unit))
         te = box_exit(scene, o, d, v, texel[:, 0])
         jump = torch.ceil(((te - near) / step - 0.5).clamp(max=MAX_LATTICE)).long()
         i = torch.where(occupied, i + 1, torch.maximum(i + 1, jump))
@@ -143,11 +147,8 @@ def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: b
         h = lattice_lengths(half, (g.float() + 0.5) / r, r)
         alpha = alpha_from_optical_depth(scene.alpha[q] * (t[:, 1] - t[:, 0]) / h)
         hit = active & occupied
-        w = torch.where(hit, T * alpha, torch.zeros_like(T))
         hits += hit.long()
-        C += w[:, None] * _colour(scene, texel, flat, unit)
-        opacity += w
-        T = torch.where(hit, T * (1.0 - alpha), T)
+        T, C, opacity = _composite(T, C, opacity, hit, alpha, _colour(scene, texel, flat, unit))
         step = torch.ones_like(i)
         if skip:
             # free voxels around: the distance field inside the grid's box, the distance to the box outside it
