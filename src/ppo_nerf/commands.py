@@ -305,7 +305,7 @@ def cmd_demo(args) -> int:
     bundle = None
     if cfg.model.field_type == "ngp":
         print("[5/5] exporting the web bundle")
-        from ppo_nerf.web.export import DEFAULT_EARLY_TERMINATION, export_run, format_summary
+        from ppo_nerf.web.export import export_run, format_summary
 
         bundle = run / "bundle"
         print(format_summary(export_run(run, bundle)))

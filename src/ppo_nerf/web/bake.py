@@ -299,7 +299,7 @@ def occupied_box(ijk: torch.Tensor, r: int) -> tuple[torch.Tensor, torch.Tensor]
 def bake(model: NGPModel, cfg: BakeConfig, cameras: Optional[torch.Tensor] = None) -> BakedGrid:
     """The baked grid of ``model``; ``cameras`` (C, 3): the training cameras' world positions, if known."""
     if cfg.colour not in COLOURS:
-        raise PPONeRFError(f"--colour {cfg.colour}: not one of {', '.join(COLOURS)}")
+        raise PPONeRFError(f"--bake-colour {cfg.colour}: not one of {', '.join(COLOURS)}")
     model = model.eval()
     r = cfg.resolution
     h = voxel_size(model, r)
