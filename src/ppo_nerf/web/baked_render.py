@@ -60,6 +60,19 @@ def _colour(scene: BakedScene, texel: torch.Tensor, flat: torch.Tensor, unit: to
     return (colour + (scene.sheen[flat] * unit).sum(-1, keepdim=True)).clamp(0.0, 1.0)
 
 
+def _start(count: int):
+    """A march's state for ``count`` rays: sample index i, transmittance T, colour C (R, 3), opacity, fetches n
+    and occupied samples (hits)."""
+    zeros = lambda: torch.zeros(count, dtype=torch.int64)  # noqa: E731
+    return zeros(), torch.ones(count), torch.zeros(count, 3), torch.zeros(count), zeros(), zeros()
+
+
+def _result(scene: BakedScene, C, opacity, n, hits, iterations) -> dict[str, torch.Tensor]:
+    """What :func:`march` returns: the colour on the background, and the counts."""
+    rgb = C + (1.0 - opacity)[:, None] * scene.background
+    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "hits": hits, "iterations": iterations}
+
+
 def _composite(T, C, opacity, hit, alpha, colour):
     """Front-to-back compositing of one sample per ray where ``hit`` (R,): transmittance T (R,), colour C (R, 3)
     and opacity (R,) after a sample of opacity ``alpha`` (R,) and ``colour`` (R, 3)."""
@@ -80,12 +93,7 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
     ext = hi - lo
     dims, step = scene.dims, scene.step
     near, far = slab(scene, o, d)
-    i = torch.zeros(len(o), dtype=torch.int64)
-    T = torch.ones(len(o))
-    C = torch.zeros(len(o), 3)
-    opacity = torch.zeros(len(o))
-    n = torch.zeros(len(o), dtype=torch.int64)
-    hits = torch.zeros(len(o), dtype=torch.int64)
+    i, T, C, opacity, n, hits = _start(len(o))
     active = far > near
     for _ in range(scene.max_steps):
         t = near + (i.float() + 0.5) * step
@@ -105,8 +113,7 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
         te = box_exit(scene, o, d, v, texel[:, 0])
         jump = torch.ceil(((te - near) / step - 0.5).clamp(max=MAX_LATTICE)).long()
         i = torch.where(occupied, i + 1, torch.maximum(i + 1, jump))
-    rgb = C + (1.0 - opacity)[:, None] * scene.background
-    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "hits": hits, "iterations": n}
+    return _result(scene, C, opacity, n, hits, n)
 
 
 @torch.no_grad()
@@ -119,12 +126,7 @@ def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: b
     span = contracted_span(rays)
     ds, r, dims, first = scene.step, scene.resolution, scene.dims, scene.first
     half = float(scene.space.half)
-    i = torch.zeros(len(o), dtype=torch.int64)
-    T = torch.ones(len(o))
-    C = torch.zeros(len(o), 3)
-    opacity = torch.zeros(len(o))
-    n = torch.zeros(len(o), dtype=torch.int64)
-    hits = torch.zeros(len(o), dtype=torch.int64)
+    i, T, C, opacity, n, hits = _start(len(o))
     iterations = torch.zeros(len(o), dtype=torch.int64)  # with the samples outside the grid's box (no fetch)
     active = span > 0
     for _ in range(scene.max_steps):
@@ -158,8 +160,7 @@ def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: b
             ahead = (SKIP_SAFETY * (free - 1).float() / r / moved).clamp(max=float(scene.max_steps)).floor().long()
             step = torch.where(occupied, step, torch.maximum(step, ahead))
         i = i + step
-    rgb = C + (1.0 - opacity)[:, None] * scene.background
-    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "hits": hits, "iterations": iterations}
+    return _result(scene, C, opacity, n, hits, iterations)
 
 
 def render_baked(scene: BakedScene, cameras: Cameras, index: int, chunk: int = 1 << 14) -> dict[str, torch.Tensor]:
