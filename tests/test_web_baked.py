@@ -14,6 +14,7 @@ from ppo_nerf.data.cameras import camera_rays
 from ppo_nerf.web.bake import BakeConfig, chebyshev_distance, fit_colour, lattice_lengths, sheen_codes, sheen_values, \
     view_directions, voxel_size
 from ppo_nerf.web.baked_bundle import BakedScene, export_baked_run, load_baked, unbounded_max_steps
+from ppo_nerf.web import baked_render
 from ppo_nerf.web.baked_render import march, march_unbounded, render_baked
 from ppo_nerf.web.bundle import BundleError, check_bundle, load_bundle, read_manifest, read_tensors
 
@@ -346,9 +347,10 @@ def _shell_scene(baked_room, r: int = 64) -> BakedScene:
                       {"v": voxels.numpy(), "s": sheen.numpy(), "a": scene.alpha.numpy()})
 
 
-def test_unbounded_skipping_renders_what_stepping_renders(baked_room):
-    """The skips of the unbounded march (a local estimate) against a march through every sample, on a grid
-    with walls in the contracted shell and empty space to skip."""
+def test_unbounded_skipping_renders_what_stepping_renders(baked_room, monkeypatch):
+    """The skips of the unbounded march (a local estimate, checked where it lands) against a march through
+    every sample, on a grid with walls in the contracted shell and empty space to skip; and the whole free
+    distance, tried first, pays against half of it alone."""
     m, _ = load_baked(baked_room)
     scene = _shell_scene(baked_room)
     cam = single_camera(torch.tensor(m["camera"]["c2w"]).view(4, 4), 32, 24, m["camera"]["fov_x"])
@@ -361,6 +363,10 @@ def test_unbounded_skipping_renders_what_stepping_renders(baked_room):
     assert float(plain["opacity"].min()) > 0.99  # every ray meets the wall
     assert value >= 40.0
     assert fast["samples"].float().mean() < 0.5 * plain["samples"].float().mean()
+    monkeypatch.setattr(baked_render, "SKIP_TRIES", (0.5,))
+    halves = march_unbounded(scene, o, d)
+    assert float(psnr(halves["rgb"], plain["rgb"])) >= 40.0
+    assert fast["samples"].float().mean() < 0.8 * halves["samples"].float().mean()
 
 
 def test_unbounded_baked_render_is_close_to_the_field(baked_room, tiny_environment_run):

@@ -78,7 +78,8 @@ def baked_sections(model: NGPModel, cfg: BakeConfig, w: _Writer,
                "occupied_fraction": float((grid.voxels[..., 3] > 0).mean()),  # of the box's voxels
                "march": ("s_i = i step in the contracted layout's measure (scene.bins), the sample at the middle of "
                          "[t(s_i), t(s_i + step)]; occupied: composite 1 - exp(-thickness[a] dt / h); empty: skip "
-                         "SKIP_SAFETY (D - 1) voxels at the contracted point's speed" if unbounded else
+                         "f (D - 1) voxels at the contracted point's speed, f the first of SKIP_TRIES whose landing "
+                         "sample stays within D - 1 voxels, else one step" if unbounded else
                          "t_i = near + (i + 0.5) step; occupied: composite alpha[a]; empty: jump past the box of "
                          "voxels within D - 1") + " (web/baked_bundle.py)"}
     return field, sampler

@@ -5,9 +5,10 @@ per pixel; ``static/baked.js`` is the same code in GLSL, line for line.
 An unbounded bundle marches the contracted layout of ``ppo_nerf/space.py`` instead (:func:`march_unbounded`):
 the rays' own segments out to the far plane, at equal steps of s, where a voxel of the contracted lattice
 spans about the same number of steps near the box and far out in the shell. An empty voxel cannot be jumped
-past exactly there (the box of empty voxels is curved in world space), so the march skips ahead by the
-distance the contracted point covers, at its speed over this step, in SKIP_SAFETY of the empty voxels around
-it: a local estimate, held by the tests to what a march without skipping renders."""
+past exactly there (the box of empty voxels is curved in world space), so the march estimates the skip from
+the contracted point's speed over this step: the whole free distance first, kept where the sample it lands
+on still lies in the box of empty voxels, else SKIP_TRIES' shorter skip, checked the same way, else one step.
+The check costs arithmetic, not a fetch; the tests hold the march to what one without skipping renders."""
 
 from __future__ import annotations
 
@@ -20,9 +21,12 @@ from ppo_nerf.space import contracted_edges, contracted_span
 from .bake import lattice_lengths
 from .baked_bundle import BakedScene
 
-SKIP_SAFETY = 0.5
-"""The fraction of an empty voxel's free distance (D - 1 voxels) an unbounded march skips, at the contracted
-point's speed over its current step (the speed changes along the skip: this is the margin)."""
+SKIP_TRIES = (1.0, 0.5)
+"""The fractions of an empty voxel's free distance (D - 1 voxels) an unbounded march tries to skip, in turn, at
+the contracted point's speed over its current step; the first whose landing sample stays within the free
+voxels is taken, else one step. The speed changes along a skip in the shell, so the whole distance often lands
+outside: on the room's first test view (a quarter of its pixels) the march takes 50.2 fetches a pixel, against
+68.7 with the half alone and 82.9 with the whole alone (docs/web.md)."""
 BIG = 1e30
 """The exit distance along an axis the ray does not move along."""
 MAX_LATTICE = 1e7
@@ -129,14 +133,19 @@ def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: b
     i, T, C, opacity, n, hits = _start(len(o))
     iterations = torch.zeros(len(o), dtype=torch.int64)  # with the samples outside the grid's box (no fetch)
     active = span > 0
+
+    def sample(index):
+        """The interval t (R, 2) of each ray's sample ``index`` (R,) and its voxel g (R, 3) on the whole lattice."""
+        s0 = index.float() * ds
+        t = contracted_edges(rays, torch.stack([s0, s0 + ds], -1))
+        x = o + unit * (0.5 * (t[:, 0] + t[:, 1]))[:, None]
+        return t, (scene.space.to_unit(x) * r).floor().long().clamp(0, r - 1)
+
     for _ in range(scene.max_steps):
-        s0 = i.float() * ds
-        active = active & (s0 < span) & (T >= scene.early_termination)
+        active = active & (i.float() * ds < span) & (T >= scene.early_termination)
         if not bool(active.any()):
             break
-        t = contracted_edges(rays, torch.stack([s0, s0 + ds], -1))  # (R, 2): the sample's interval
-        x = o + unit * (0.5 * (t[:, 0] + t[:, 1]))[:, None]
-        g = (scene.space.to_unit(x) * r).floor().long().clamp(0, r - 1)  # the voxel on the whole lattice
+        t, g = sample(i)
         v = g - first
         inside = ((v >= 0) & (v < dims)).all(-1)
         vc = torch.minimum(v.clamp_min(0), dims - 1)
@@ -157,8 +166,14 @@ def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: b
             free = torch.where(inside, texel[:, 0], torch.maximum(-v, v - (dims - 1)).amax(-1))
             ends = scene.space.to_unit(o[:, None, :] + unit[:, None, :] * t[:, :, None])  # (R, 2, 3)
             moved = (ends[:, 1] - ends[:, 0]).abs().amax(-1).clamp_min(1e-12)  # grid units over this step
-            ahead = (SKIP_SAFETY * (free - 1).float() / r / moved).clamp(max=float(scene.max_steps)).floor().long()
-            step = torch.where(occupied, step, torch.maximum(step, ahead))
+            ahead = torch.ones_like(i)
+            chosen = occupied.clone()
+            for fraction in SKIP_TRIES:
+                a = (fraction * (free - 1).float() / r / moved).clamp(max=float(scene.max_steps)).floor().long()
+                lands = (sample(i + a)[1] - g).abs().amax(-1) <= free - 1
+                ahead = torch.where(~chosen & lands, a, ahead)
+                chosen |= lands
+            step = torch.maximum(step, ahead)
         i = i + step
     return _result(scene, C, opacity, n, hits, iterations)
 

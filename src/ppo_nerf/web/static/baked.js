@@ -11,7 +11,7 @@ import { CAMERA, FULLSCREEN_VS, glslFloat, HEADER, spaceCode } from "./glsl.js";
 import { Renderer, setCameraUniforms } from "./renderer.js";
 
 export const BAKED_KIND = "baked";
-const SKIP_SAFETY = 0.5; // web/baked_render.py's
+const SKIP_TRIES = [1.0, 0.5]; // web/baked_render.py's
 
 /** The texel of voxel v: a bundle with field.sheen packs the voxel (low bytes) and its sheen's codes (the high
  * bytes of r, g, b) into one RGBA16UI texel, so that the sheen costs no fetch of its own. */
@@ -107,7 +107,8 @@ function voxelTexture(gl, [NX, NY, NZ], values, format, type) {
 
 /** The unbounded march (web/baked_render.py's march_unbounded): the contracted layout's bins of glsl.js at
  * equal steps of s, each sample at the middle of its interval, the voxel of the contracted lattice it falls in;
- * an empty one (or one outside the grid's box) skips SKIP_SAFETY of its free distance at the point's speed. */
+ * an empty one (or one outside the grid's box) skips the first of SKIP_TRIES' fractions of its free distance,
+ * at the point's speed, whose landing sample still lies within the free voxels (else one step). */
 function bakedUnboundedFS(manifest) {
   const s = manifest.sampler;
   const f = manifest.field;
@@ -123,9 +124,17 @@ const ivec3 DIMS = ivec3(${NX}, ${NY}, ${NZ});
 const ivec3 FIRST = ivec3(${f.first.join(", ")});
 const int RES = ${R};
 const float VOXEL_LENGTH = ${glslFloat(fr(half * 4.0 / R))};  // half * 4 / resolution: the inner box's voxel
-const float SKIP_SAFETY = ${glslFloat(SKIP_SAFETY)};
+const float SKIP_TRIES[${SKIP_TRIES.length}] = float[](${SKIP_TRIES.map(glslFloat).join(", ")});
 layout(location = 0) out vec4 oColor;
 layout(location = 1) out vec4 oOpacity;
+// the voxel on the whole lattice of sample i's midpoint, and its interval [t0, t1]
+ivec3 latticeAt(Bins b, vec3 o, vec3 d, int i, out float t0, out float t1) {
+  float s0 = float(i) * uStep;
+  t0 = edgeAt(b, s0);
+  t1 = edgeAt(b, s0 + uStep);
+  vec3 x = o + d * (0.5 * (t0 + t1));
+  return clamp(ivec3(floor(sceneUnit(x) * float(RES))), ivec3(0), ivec3(RES - 1));
+}
 void main() {
   vec3 o, d;
   cameraRay(o, d);   // d is of unit length
@@ -140,10 +149,8 @@ void main() {
   for (int k = 0; k < ${s.max_steps}; k++) {
     float s0 = float(i) * uStep;
     if (!(s0 < span) || T < ${glslFloat(s.early_termination)}) break;
-    float t0 = edgeAt(b, s0);
-    float t1 = edgeAt(b, s0 + uStep);
-    vec3 x = o + d * (0.5 * (t0 + t1));
-    ivec3 g = clamp(ivec3(floor(sceneUnit(x) * float(RES))), ivec3(0), ivec3(RES - 1));
+    float t0, t1;
+    ivec3 g = latticeAt(b, o, d, i, t0, t1);
     ivec3 v = g - FIRST;
     bool inside = all(greaterThanEqual(v, ivec3(0))) && all(lessThan(v, DIMS));
     int q = 0;
@@ -173,8 +180,14 @@ void main() {
     }
     vec3 e = abs(sceneUnit(o + d * t1) - sceneUnit(o + d * t0));
     float moved = max(max(max(e.x, e.y), e.z), 1e-12);
-    float ahead = floor(min(SKIP_SAFETY * float(freeVoxels - 1) / float(RES) / moved, ${glslFloat(s.max_steps)}));
-    i = max(i + 1, i + int(ahead));
+    int ahead = 1;
+    for (int j = 0; j < ${SKIP_TRIES.length}; j++) {
+      int a = int(floor(min(SKIP_TRIES[j] * float(freeVoxels - 1) / float(RES) / moved, ${glslFloat(s.max_steps)})));
+      float u0, u1;
+      ivec3 dg = abs(latticeAt(b, o, d, i + a, u0, u1) - g);
+      if (max(max(dg.x, dg.y), dg.z) <= freeVoxels - 1) { ahead = a; break; }
+    }
+    i = max(i + 1, i + ahead);
   }
   C += (1.0 - opacity) * uBackground;
   oColor = vec4(clamp(C, 0.0, 1.0), float(min(n, 255)) / 255.0);
