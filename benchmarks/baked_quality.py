@@ -52,6 +52,7 @@ def measure(run: Path, out_dir: Path, resolution: int, max_views: int, supersamp
                       "baked_spp": float(baked["samples_per_ray"].mean()),
                       "baked_hits": float(baked["hits_per_ray"].mean()),
                       "baked_iterations": float(baked["iterations_per_ray"].mean()),
+                      "baked_checks": float(baked["checks_per_ray"].mean()),
                       "field_spp": float(field["samples_per_ray"].float().mean())})
     mean = lambda k: sum(v[k] for v in views) / len(views)  # noqa: E731
     blob = (bundle / "weights.bin").read_bytes()
@@ -59,12 +60,14 @@ def measure(run: Path, out_dir: Path, resolution: int, max_views: int, supersamp
     return {"resolution": resolution, "supersample": supersample, "colour": colour, "dims": m["field"]["dims"],
             "colour_directions": m["field"]["colour"], "bake_seconds": bake_s, "views": views,
             **{k: mean(k) for k in ("baked_vs_field", "field_vs_gt", "baked_vs_gt", "baked_spp", "baked_hits", "baked_iterations",
+                                    "baked_checks",
                                    "field_spp")},
             "field_minus_baked_vs_gt_db": mean("field_vs_gt") - mean("baked_vs_gt"),
             "occupied_fraction": m["sampler"]["occupied_fraction"],
             "weights_bytes": len(blob), "weights_gzip_bytes": len(gzip.compress(blob, 6)),
             "bundle_gzip_bytes": sum(len(gzip.compress(p.read_bytes(), 6)) for p in files),
-            "cost_per_pixel": baked_cost(m, mean("baked_spp"), mean("baked_hits"), mean("baked_iterations"))}
+            "cost_per_pixel": baked_cost(m, mean("baked_spp"), mean("baked_hits"), mean("baked_iterations"),
+                                         mean("baked_checks"))}
 
 
 def main() -> None:

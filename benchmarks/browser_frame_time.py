@@ -110,8 +110,8 @@ class Reference:
                 out = render_view(model, cam, 0, model.space, torch.tensor(self.m["scene"]["background"]))
             self.cache[mode] = ((out["rgb"].numpy() * 255 + 0.5).astype(np.uint8),
                                 float(out["samples_per_ray"].float().mean()),
-                                *((float(out["hits_per_ray"].mean()),
-                                   float(out["iterations_per_ray"].mean())) if mode == "baked" else (0.0, None)))
+                                *((float(out["hits_per_ray"].mean()), float(out["iterations_per_ray"].mean()),
+                                   float(out["checks_per_ray"].mean())) if mode == "baked" else (0.0, None, 0.0)))
         return self.cache[mode]
 
 
@@ -127,15 +127,15 @@ def compare(page, ref, mode: str) -> dict:
     import imageio.v2 as imageio
 
     img = imageio.imread(io.BytesIO(page.snapshot_png()))[..., :3]
-    want, spp, _, _ = ref(mode)
+    want, spp, *_ = ref(mode)
     return {"psnr_vs_pytorch": float(psnr(torch.from_numpy(img / 255.0), torch.from_numpy(want / 255.0))),
             "pytorch_samples_per_pixel": spp}
 
 
-def cost_of(m: dict, sampler: str, spp: float, hits: float = 0.0, iterations=None) -> dict:
-    """``hits``, ``iterations``: the baked bundle's occupied samples per pixel (each adds the sheen) and its
-    march's steps, from the PyTorch reference."""
-    return baked_cost(m, spp, hits, iterations) if sampler == "baked" else pixel_cost(m, sampler, spp)
+def cost_of(m: dict, sampler: str, spp: float, hits: float = 0.0, iterations=None, checks: float = 0.0) -> dict:
+    """``hits``, ``iterations``, ``checks``: the baked bundle's occupied samples per pixel (each adds the sheen),
+    its march's steps and its skips' landing checks, from the PyTorch reference."""
+    return baked_cost(m, spp, hits, iterations, checks) if sampler == "baked" else pixel_cost(m, sampler, spp)
 
 
 def steady(targets, args) -> list[dict]:

@@ -67,21 +67,25 @@ BAKED_SHEEN_MACS = 18
 BAKED_UNBOUNDED_RAY_MACS = 50
 """Per pixel of an unbounded baked pass: the camera ray (30) and its bins against the inner box (rayBins: the
 slab test, the closest approach, the three parts of s: 20)."""
-BAKED_UNBOUNDED_STEP_MACS = 90
+BAKED_UNBOUNDED_STEP_MACS = 83
 """Per sample of an unbounded baked pass, the larger of its two branches: s (1), the interval's two edges
 (edgeAt: 6 each), the midpoint (4), its contracted grid point (sceneUnit: 20), the voxel index (3), then
 either compositing (the voxel's length from its centre 10, the opacity's exponent 4, the composite 6: 20) or
-the skip (the interval's two ends contracted, 40, their max-norm difference 3, the skip 4: 47)."""
+the skip's speed (the interval's two ends contracted, 40, their max-norm difference 3: 43)."""
+BAKED_UNBOUNDED_CHECK_MACS = 47
+"""Per landing check of an unbounded skip (the reference's ``checks_per_ray``): the skip (4), the landing
+sample's s, edges, midpoint, contracted grid point and voxel (40), its distance from this voxel (3)."""
 
 
-def baked_cost(m: dict, spp: float, hits: float = 0.0, iterations: float | None = None) -> dict:
+def baked_cost(m: dict, spp: float, hits: float = 0.0, iterations: float | None = None, checks: float = 0.0) -> dict:
     """Per pixel of a baked bundle at ``spp`` voxel fetches per pixel, ``hits`` of them in occupied voxels: one
     texel per sample (RGBA8UI, or RGBA16UI with the voxel's sheen beside it where the bundle has field.sheen,
     whose arithmetic each occupied sample adds); no MLP. An
     unbounded march also steps outside the grid's box, fetching nothing: ``iterations`` counts those too
-    (the reference's ``iterations_per_ray``; ``spp`` where None)."""
+    (the reference's ``iterations_per_ray``; ``spp`` where None), and checks where its skips land (``checks``)."""
     sheen = hits if "sheen" in m["field"] else 0.0
     ray, step = ((BAKED_UNBOUNDED_RAY_MACS, BAKED_UNBOUNDED_STEP_MACS) if m["scene"].get("unbounded")
                  else (BAKED_RAY_MACS, BAKED_STEP_MACS))
     steps = spp if iterations is None else iterations
-    return {"fetches": spp, "macs": ray + step * steps + BAKED_SHEEN_MACS * sheen, "policy_weight_reads": 0}
+    macs = ray + step * steps + BAKED_SHEEN_MACS * sheen + BAKED_UNBOUNDED_CHECK_MACS * checks
+    return {"fetches": spp, "macs": macs, "policy_weight_reads": 0}

@@ -15,7 +15,7 @@ from ppo_nerf.web.bake import BakeConfig, chebyshev_distance, fit_colour, lattic
     view_directions, voxel_size
 from ppo_nerf.web.baked_bundle import BakedScene, export_baked_run, load_baked, unbounded_max_steps
 from ppo_nerf.web import baked_render
-from ppo_nerf.web.baked_render import march, march_unbounded, render_baked
+from ppo_nerf.web.baked_render import SKIP_TRIES, march, march_unbounded, render_baked
 from ppo_nerf.web.bundle import BundleError, check_bundle, load_bundle, read_manifest, read_tensors
 
 RES = 32
@@ -363,6 +363,8 @@ def test_unbounded_skipping_renders_what_stepping_renders(baked_room, monkeypatc
     assert float(plain["opacity"].min()) > 0.99  # every ray meets the wall
     assert value >= 40.0
     assert fast["samples"].float().mean() < 0.5 * plain["samples"].float().mean()
+    empty = (fast["iterations"] - fast["hits"]).sum()  # each empty sample checks one or both tries
+    assert empty <= fast["checks"].sum() <= len(SKIP_TRIES) * empty and int(plain["checks"].sum()) == 0
     monkeypatch.setattr(baked_render, "SKIP_TRIES", (0.5,))
     halves = march_unbounded(scene, o, d)
     assert float(psnr(halves["rgb"], plain["rgb"])) >= 40.0

@@ -117,7 +117,7 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
         te = box_exit(scene, o, d, v, texel[:, 0])
         jump = torch.ceil(((te - near) / step - 0.5).clamp(max=MAX_LATTICE)).long()
         i = torch.where(occupied, i + 1, torch.maximum(i + 1, jump))
-    return _result(scene, C, opacity, n, hits, n)
+    return {**_result(scene, C, opacity, n, hits, n), "checks": torch.zeros_like(n)}
 
 
 @torch.no_grad()
@@ -132,6 +132,7 @@ def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: b
     half = float(scene.space.half)
     i, T, C, opacity, n, hits = _start(len(o))
     iterations = torch.zeros(len(o), dtype=torch.int64)  # with the samples outside the grid's box (no fetch)
+    checks = torch.zeros(len(o), dtype=torch.int64)  # the skips' landing checks (arithmetic, no fetch)
     active = span > 0
 
     def sample(index):
@@ -170,17 +171,19 @@ def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: b
             chosen = occupied.clone()
             for fraction in SKIP_TRIES:
                 a = (fraction * (free - 1).float() / r / moved).clamp(max=float(scene.max_steps)).floor().long()
+                checks += (active & ~chosen).long()
                 lands = (sample(i + a)[1] - g).abs().amax(-1) <= free - 1
                 ahead = torch.where(~chosen & lands, a, ahead)
                 chosen |= lands
             step = torch.maximum(step, ahead)
         i = i + step
-    return _result(scene, C, opacity, n, hits, iterations)
+    return {**_result(scene, C, opacity, n, hits, iterations), "checks": checks}
 
 
 def render_baked(scene: BakedScene, cameras: Cameras, index: int, chunk: int = 1 << 14) -> dict[str, torch.Tensor]:
     """One camera's image from the baked grid: rgb (H, W, 3), opacity (H, W), samples_per_ray (H, W) (voxel
-    fetches), hits_per_ray (H, W) (the occupied ones), iterations_per_ray (H, W) (the march's steps)."""
+    fetches), hits_per_ray (H, W) (the occupied ones), iterations_per_ray (H, W) (the march's steps),
+    checks_per_ray (H, W) (an unbounded march's landing checks)."""
     origins, directions = camera_rays(cameras, index)
     parts = [march(scene, origins[a:a + chunk].cpu(), directions[a:a + chunk].cpu())
              for a in range(0, len(origins), chunk)]
@@ -189,4 +192,5 @@ def render_baked(scene: BakedScene, cameras: Cameras, index: int, chunk: int = 1
             "opacity": torch.cat([p["opacity"] for p in parts]).view(h, w),
             "samples_per_ray": torch.cat([p["samples"] for p in parts]).view(h, w).float(),
             "hits_per_ray": torch.cat([p["hits"] for p in parts]).view(h, w).float(),
-            "iterations_per_ray": torch.cat([p["iterations"] for p in parts]).view(h, w).float()}
+            "iterations_per_ray": torch.cat([p["iterations"] for p in parts]).view(h, w).float(),
+            "checks_per_ray": torch.cat([p["checks"] for p in parts]).view(h, w).float()}
