@@ -24,9 +24,9 @@ from .baked_bundle import BakedScene
 SKIP_TRIES = (1.0, 0.5)
 """The fractions of an empty voxel's free distance (D - 1 voxels) an unbounded march tries to skip, in turn, at
 the contracted point's speed over its current step; the first whose landing sample stays within the free
-voxels is taken, else one step. The speed changes along a skip in the shell, so the whole distance often lands
-outside: on the room's first test view (a quarter of its pixels) the march takes 50.2 fetches a pixel, against
-68.7 with the half alone and 82.9 with the whole alone (docs/web.md)."""
+voxels is taken, else one step. The speed changes along a skip in the shell: on the room's test views the whole
+distance lands outside on 13 % of the empty samples, and the march takes 46.4 fetches a pixel where the half
+alone took 64.9 (docs/benchmarks.md)."""
 BIG = 1e30
 """The exit distance along an axis the ray does not move along."""
 MAX_LATTICE = 1e7
@@ -88,7 +88,8 @@ def _composite(T, C, opacity, hit, alpha, colour):
 def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torch.Tensor]:
     """rgb (R, 3) on the background, opacity (R,), samples (R,): the texel fetches each ray made (one a sample:
     the viewer packs the sheen beside the voxel in one RGBA16UI texel), hits (R,): the occupied ones (each reads
-    and adds the sheen), iterations (R,): the march's steps (an unbounded one's outside the grid fetch nothing)."""
+    and adds the sheen), iterations (R,): the march's steps (an unbounded one's outside the grid fetch nothing),
+    checks (R,): where an unbounded march checked its skips' landing samples (none in a bounded one)."""
     if scene.unbounded:
         return march_unbounded(scene, o, d)
     o, d = o.float(), d.float()
