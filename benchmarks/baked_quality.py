@@ -59,9 +59,8 @@ def measure(run: Path, out_dir: Path, resolution: int, max_views: int, supersamp
     files = [p for p in bundle.iterdir() if p.is_file()]
     return {"resolution": resolution, "supersample": supersample, "colour": colour, "dims": m["field"]["dims"],
             "colour_directions": m["field"]["colour"], "bake_seconds": bake_s, "views": views,
-            **{k: mean(k) for k in ("baked_vs_field", "field_vs_gt", "baked_vs_gt", "baked_spp", "baked_hits", "baked_iterations",
-                                    "baked_checks",
-                                   "field_spp")},
+            **{k: mean(k) for k in ("baked_vs_field", "field_vs_gt", "baked_vs_gt", "baked_spp", "baked_hits",
+                                    "baked_iterations", "baked_checks", "field_spp")},
             "field_minus_baked_vs_gt_db": mean("field_vs_gt") - mean("baked_vs_gt"),
             "occupied_fraction": m["sampler"]["occupied_fraction"],
             "weights_bytes": len(blob), "weights_gzip_bytes": len(gzip.compress(blob, 6)),

@@ -71,10 +71,11 @@ def _start(count: int):
     return zeros(), torch.ones(count), torch.zeros(count, 3), torch.zeros(count), zeros(), zeros()
 
 
-def _result(scene: BakedScene, C, opacity, n, hits, iterations) -> dict[str, torch.Tensor]:
+def _result(scene: BakedScene, C, opacity, n, hits, iterations, checks) -> dict[str, torch.Tensor]:
     """What :func:`march` returns: the colour on the background, and the counts."""
     rgb = C + (1.0 - opacity)[:, None] * scene.background
-    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "hits": hits, "iterations": iterations}
+    return {"rgb": rgb.clamp(0.0, 1.0), "opacity": opacity, "samples": n, "hits": hits, "iterations": iterations,
+            "checks": checks}
 
 
 def _composite(T, C, opacity, hit, alpha, colour):
@@ -118,7 +119,7 @@ def march(scene: BakedScene, o: torch.Tensor, d: torch.Tensor) -> dict[str, torc
         te = box_exit(scene, o, d, v, texel[:, 0])
         jump = torch.ceil(((te - near) / step - 0.5).clamp(max=MAX_LATTICE)).long()
         i = torch.where(occupied, i + 1, torch.maximum(i + 1, jump))
-    return {**_result(scene, C, opacity, n, hits, n), "checks": torch.zeros_like(n)}
+    return _result(scene, C, opacity, n, hits, n, torch.zeros_like(n))
 
 
 @torch.no_grad()
@@ -178,7 +179,7 @@ def march_unbounded(scene: BakedScene, o: torch.Tensor, d: torch.Tensor, skip: b
                 chosen |= lands
             step = torch.maximum(step, ahead)
         i = i + step
-    return {**_result(scene, C, opacity, n, hits, iterations), "checks": checks}
+    return _result(scene, C, opacity, n, hits, iterations, checks)
 
 
 def render_baked(scene: BakedScene, cameras: Cameras, index: int, chunk: int = 1 << 14) -> dict[str, torch.Tensor]:
