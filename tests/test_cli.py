@@ -160,3 +160,13 @@ def test_export_device_without_cuda_is_one_line(capsys, trained_run, tmp_path):
 def test_make_scene_cli(capsys, tmp_path):
     code, out, _ = run_cli(capsys, "make-scene", "--output", str(tmp_path / "s"), "--resolution", "16", "--views", "4")
     assert code == 0 and (tmp_path / "s" / "transforms_train.json").is_file()
+
+
+def test_coarse_to_fine_flag_sets_the_field():
+    from ppo_nerf.cli import make_parser
+    from ppo_nerf.commands import build_train_config
+
+    base = ["train", "--data", "x", "--preset", "ngp-capture", "--output", "y"]
+    assert build_train_config(make_parser().parse_args(base)).model.ngp.coarse_to_fine == 0.0
+    cfg = build_train_config(make_parser().parse_args(base + ["--coarse-to-fine", "0.5"]))
+    assert cfg.model.ngp.coarse_to_fine == 0.5

@@ -119,6 +119,7 @@ def test_keep_every_pins_checkpoints(tiny_scene, tmp_path, small_config):
     (["--preset", "ngp-uniform"], "not --preset"),
     (["--seed", "3"], "--seed"),
     (["--downscale", "2"], "--downscale"),
+    (["--coarse-to-fine", "0.5"], "--coarse-to-fine"),
     (["--overwrite"], "--overwrite"),
     (["--data", "/elsewhere"], "not --data"),
 ])

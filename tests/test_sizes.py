@@ -82,7 +82,7 @@ def test_training_saves_the_numbers_and_a_resume_keeps_them(tiny_scene, tmp_path
 
 
 def test_size_flags_reject_nonsense(capsys):
-    for flags in (["--samples-per-step", "0"], ["--render-chunk", "lots"]):
+    for flags in (["--samples-per-step", "0"], ["--render-chunk", "lots"], ["--coarse-to-fine", "1.5"]):
         with pytest.raises(SystemExit) as e:
             main(["train", "--data", "x", "--preset", "ngp-occ", "--output", "y"] + flags)
         assert e.value.code == 2 and flags[0] in capsys.readouterr().err
