@@ -170,3 +170,9 @@ def test_coarse_to_fine_flag_sets_the_field():
     assert build_train_config(make_parser().parse_args(base)).model.ngp.coarse_to_fine == 0.0
     cfg = build_train_config(make_parser().parse_args(base + ["--coarse-to-fine", "0.5"]))
     assert cfg.model.ngp.coarse_to_fine == 0.5
+
+
+def test_hash_grid_flags_on_the_nerf_preset_are_one_line(capsys):
+    for flags, words in ((["--coarse-to-fine", "0.5"], "--coarse-to-fine"), (["--appearance-dim", "4"], "--appearance-dim")):
+        code, _, err = run_cli(capsys, "train", "--data", "x", "--preset", "nerf", "--output", "y", *flags)
+        assert code != 0 and len(err.strip().splitlines()) == 1 and words in err and "'nerf'" in err, err

@@ -108,7 +108,7 @@ def build_train_config(args):
     cfg = preset(args.preset)
     cfg.data = str(args.data)
     cfg.device = args.device
-    _check_appearance(cfg, getattr(args, "appearance_dim", None))
+    _check_hash_grid_flags(cfg, args)
     for f in CONFIG_FLAGS:
         if _given(args, f) is not None:
             _set(cfg, f.path, _given(args, f))
@@ -131,10 +131,16 @@ def default_preset(data: Path) -> tuple[str, str]:
     return "ngp-occ", "a bounded scene"
 
 
-def _check_appearance(cfg, dim) -> None:
-    """``--appearance-dim``: the hash-grid field's per-image codes (fields/ngp.py) only."""
-    if dim and cfg.model.field_type != "ngp":
-        raise PPONeRFError(f"--appearance-dim: the {cfg.method!r} preset's field has no appearance embedding")
+HASH_GRID_FLAGS = {"appearance_dim": "appearance embedding", "coarse_to_fine": "hash-grid levels to open in turn"}
+"""``train`` flags that only the hash-grid field (fields/ngp.py) reads, and what another field lacks."""
+
+
+def _check_hash_grid_flags(cfg, args) -> None:
+    """A hash-grid flag given (non-zero) to a preset of another field would do nothing: say so."""
+    for dest, what in HASH_GRID_FLAGS.items():
+        if getattr(args, dest, None) and cfg.model.field_type != "ngp":
+            flag = "--" + dest.replace("_", "-")
+            raise PPONeRFError(f"{flag}: the {cfg.method!r} preset's field has no {what}")
 
 
 def resume_config(args):
