@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -29,13 +30,15 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return -10.0 * np.log10(max(mse, 1e-12))
 
 
-def gallery(data: Path, runs: list[tuple[str, Path]], output: Path) -> Path:
+def gallery(data: Path, runs: list[tuple[str, Path]], output: Path, only: Optional[list[str]] = None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     views = sorted(p.stem for p in runs[0][1].glob("*.png") if not p.stem.endswith(("_error", "_samples")))
+    if only:
+        views = [v for v in views if v in only]
     cols = 1 + 2 * len(runs)
     fig, axes = plt.subplots(len(views), cols, figsize=(2.6 * cols, 1.7 * len(views) + 0.3), squeeze=False)
     for r, view in enumerate(views):
@@ -61,10 +64,11 @@ def main() -> None:
     ap.add_argument("--data", type=Path, required=True, help="the dataset folder (its images/ hold the photos)")
     ap.add_argument("--run", action="append", required=True, metavar="NAME=FOLDER",
                     help="a name and the folder of its eval images (repeat)")
+    ap.add_argument("--views", default=None, help="comma-separated view names to show (default: every one)")
     ap.add_argument("--output", type=Path, required=True)
     args = ap.parse_args()
     runs = [(s.split("=", 1)[0], Path(s.split("=", 1)[1])) for s in args.run]
-    print(gallery(args.data, runs, args.output))
+    print(gallery(args.data, runs, args.output, args.views.split(",") if args.views else None))
 
 
 if __name__ == "__main__":

@@ -167,9 +167,26 @@ def test_coarse_to_fine_flag_sets_the_field():
     from ppo_nerf.commands import build_train_config
 
     base = ["train", "--data", "x", "--preset", "ngp-capture", "--output", "y"]
-    assert build_train_config(make_parser().parse_args(base)).model.ngp.coarse_to_fine == 0.0
-    cfg = build_train_config(make_parser().parse_args(base + ["--coarse-to-fine", "0.5"]))
+    assert build_train_config(make_parser().parse_args(base)).model.ngp.coarse_to_fine == 0.5  # the preset's
+    cfg = build_train_config(make_parser().parse_args(base + ["--coarse-to-fine", "0"]))
+    assert cfg.model.ngp.coarse_to_fine == 0.0
+    occ = ["train", "--data", "x", "--preset", "ngp-occ", "--output", "y"]
+    assert build_train_config(make_parser().parse_args(occ)).model.ngp.coarse_to_fine == 0.0
+    cfg = build_train_config(make_parser().parse_args(occ + ["--coarse-to-fine", "0.5"]))
     assert cfg.model.ngp.coarse_to_fine == 0.5
+
+
+def test_distortion_loss_flag_sets_the_train_config_and_refuses_a_negative_weight(capsys):
+    from ppo_nerf.cli import make_parser
+    from ppo_nerf.commands import build_train_config
+
+    base = ["train", "--data", "x", "--preset", "ngp-occ", "--output", "y"]
+    assert build_train_config(make_parser().parse_args(base)).train.distortion_loss == 0.0
+    cfg = build_train_config(make_parser().parse_args(base + ["--distortion-loss", "0.002"]))
+    assert cfg.train.distortion_loss == 0.002
+    with pytest.raises(SystemExit) as e:
+        main([*base, "--distortion-loss", "-1"])
+    assert e.value.code == 2 and "--distortion-loss" in capsys.readouterr().err
 
 
 def test_hash_grid_flags_on_the_nerf_preset_are_one_line(capsys):

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from ppo_nerf.losses import distortion_loss, interlevel_loss, outer_bound
+from ppo_nerf.losses import distortion_loss, interlevel_loss, outer_bound, packed_distortion_loss
 from ppo_nerf.rendering import transmittance_dense, weights_from_optical_depth
 from ppo_nerf.samplers.bins import distances_from_unit, invert_cdf, stratified_unit_edges, unit_from_distances
 from ppo_nerf.samplers.proposal import ProposalSampler, ProposalSamplerConfig
@@ -70,6 +70,29 @@ def test_distortion_loss_against_brute_force():
         pairs = sum(w[i, a] * w[i, b] * abs(mid[i, a] - mid[i, b]) for a in range(12) for b in range(12))
         brute.append(pairs + (w[i] ** 2 * (edges[i, 1:] - edges[i, :-1])).sum() / 3)
     torch.testing.assert_close(distortion_loss(edges, w), torch.stack(brute).mean())
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_packed_distortion_equals_the_dense_loss_with_the_left_out_intervals_at_zero(dtype):
+    g = torch.Generator().manual_seed(5)
+    r, k = 7, 16
+    edges = _random_edges(r, k, g).to(dtype)
+    w = torch.rand(r, k, generator=g, dtype=dtype)
+    keep = torch.rand(r, k, generator=g) < 0.4
+    keep[2] = False  # a ray with no sample at all
+    keep[4] = False
+    keep[4, 9] = True  # and one with a single sample
+    ray, col = keep.nonzero(as_tuple=True)  # sorted by ray, then by distance: RaySamples' order
+    w_packed = w[ray, col].clone().requires_grad_()
+    got = packed_distortion_loss(ray, edges[ray, col], edges[ray, col + 1], w_packed, r)
+    dense = torch.zeros(r, k, dtype=dtype).index_put((ray, col), w_packed)
+    want = distortion_loss(edges, dense)
+    torch.testing.assert_close(got, want)
+    g_got, = torch.autograd.grad(got, w_packed, retain_graph=True)
+    g_want, = torch.autograd.grad(want, w_packed)
+    torch.testing.assert_close(g_got, g_want)
+    empty = torch.zeros(0, dtype=dtype)
+    assert float(packed_distortion_loss(ray[:0], empty, empty, empty, r)) == 0.0
 
 
 def test_distortion_prefers_one_compact_peak_to_two():
@@ -244,3 +267,35 @@ def test_weights_from_optical_depth_are_the_dense_composites_weights():
     sd = torch.rand(5, 9, generator=torch.Generator().manual_seed(6), dtype=torch.float64) * 2
     alphas = 1.0 - torch.exp(-sd)
     torch.testing.assert_close(weights_from_optical_depth(sd), transmittance_dense(alphas) * alphas)
+
+
+@pytest.mark.parametrize("unbounded", [False, True])
+def test_the_training_step_adds_the_distortion_loss_of_its_samples_in_normalised_distance(unbounded):
+    from ppo_nerf.engine.distributed import FieldStep
+    from ppo_nerf.rays import RaySamples
+
+    g = torch.Generator().manual_seed(6)
+    space = SceneSpace(torch.tensor([[-1.0] * 3, [1.0] * 3]), unbounded)
+    origins = torch.tensor([[0.0, 0.0, -3.0]]).repeat(3, 1) + 0.1 * torch.randn(3, 3, generator=g)
+    rays = space.ray_bundle(origins, torch.nn.functional.normalize(torch.randn(3, 3, generator=g) * 0.1 + torch.tensor([0, 0, 1.0]), dim=-1))
+    s = torch.sort(torch.rand(3, 9, generator=g), 1).values  # (R, 9) normalised edges: 8 intervals a ray
+    t = distances_from_unit(rays, s)
+    keep = torch.rand(3, 8, generator=g) < 0.6
+    ray, col = keep.nonzero(as_tuple=True)
+    samples = RaySamples(ray, t[ray, col], t[ray, col + 1], 3)
+    weights = torch.rand(len(ray), generator=g)
+    dense = torch.zeros(3, 8).index_put((ray, col), weights)
+
+    class Fixed(torch.nn.Module):  # a model whose forward is these samples and weights
+        def training_forward(self, rays, background, progress):
+            return {"ray_samples": samples, "weights": weights, "rgb": torch.zeros(3, 3)}
+
+        def training_loss(self, out, target):
+            return torch.zeros(())
+
+    param = torch.nn.Parameter(torch.zeros(1))
+    loss, _ = FieldStep(Fixed(), [param], distortion=0.5)(rays, None, torch.zeros(3, 3), 0.0)
+    torch.testing.assert_close(loss, 0.5 * distortion_loss(unit_from_distances(rays, t).clamp(0, 1), dense),
+                               rtol=1e-4, atol=1e-6)
+    off, _ = FieldStep(Fixed(), [param])(rays, None, torch.zeros(3, 3), 0.0)
+    assert float(off) == 0.0

@@ -152,10 +152,13 @@ def _add_train(sub) -> None:
     s.add_argument("--depth-loss", type=_nonnegative_float, default=None, metavar="W",
                    help="weight of the depth loss on pixels of known depth (the sparse depth maps process-data "
                         "writes from COLMAP's points; default: the preset's, 0.1 for ngp-capture, else 0)")
+    s.add_argument("--distortion-loss", type=_nonnegative_float, default=None, metavar="W",
+                   help="weight of mip-NeRF 360's distortion loss on every training ray, which pulls its weight "
+                        "into one compact peak against floaters (default 0; ngp-prop has its own; on buddha 0.002 put "
+                        "a wall before the nearest camera, docs/captures.md)")
     s.add_argument("--coarse-to-fine", type=_share, default=None, metavar="F",
                    help="open the hash grid's levels one by one, coarsest first, over this share of the budget "
-                        "(default 0: all from the start); on buddha 0.5 kept the PSNR at 0.55x the samples per "
-                        "ray and showed the object in every held-out view (docs/captures.md)")
+                        "(default: the preset's, 0.5 for ngp-capture, else 0: all from the start)")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
     s.add_argument("--view", action="store_true", help="serve a live web preview that refreshes while training")
     s.add_argument("--view-every", type=_positive_float, default=15.0, help="seconds between live re-exports")

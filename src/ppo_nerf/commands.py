@@ -60,6 +60,7 @@ CONFIG_FLAGS = (
     ConfigFlag("samples_per_step", "train.target_samples_per_step", "fixed"),
     ConfigFlag("appearance_dim", "model.ngp.appearance_dim", "fixed"),
     ConfigFlag("depth_loss", "train.depth_loss", "fixed"),
+    ConfigFlag("distortion_loss", "train.distortion_loss", "fixed"),
     ConfigFlag("coarse_to_fine", "model.ngp.coarse_to_fine", "fixed"),
     ConfigFlag("keep_every", "train.keep_every", "set"),
     ConfigFlag("checkpoint_seconds", "train.checkpoint_seconds", "set"),

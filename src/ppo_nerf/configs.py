@@ -116,6 +116,11 @@ class TrainConfig:
     depth_loss: float = 0.0
     """Weight of the depth loss (losses.line_of_sight_loss) on rays through pixels of known depth:
     the sparse depth maps process-data writes from COLMAP's points (0: off, and no depth is read)."""
+    distortion_loss: float = 0.0
+    """Weight of mip-NeRF 360's distortion loss (losses.packed_distortion_loss) on every training
+    ray's samples, in the ray's normalised distance: it pulls each ray's weight into one compact
+    peak, against floaters and smears along the view (0: off). On ngp-prop it comes on top of the
+    proposal sampler's own (``model.sampler.proposal.distortion_weight``)."""
     depth_rays: int = 512
     """Rays of known depth added to each step's batch when ``depth_loss`` is on."""
     depth_margin: float = 0.03
@@ -172,9 +177,11 @@ def _ngp_prop() -> RunConfig:
 
 def _ngp_capture() -> RunConfig:
     """The default for real captures (unbounded scenes): ngp-occ with the depth loss on the sparse
-    depth maps process-data writes from COLMAP's points (docs/captures.md: what it buys on buddha)."""
+    depth maps process-data writes from COLMAP's points, and the hash levels opened coarse to fine
+    over half the budget (docs/captures.md: what each buys on buddha and on the registered room)."""
     cfg = RunConfig(method="ngp-capture", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="occupancy")))
     cfg.train.depth_loss = 0.1
+    cfg.model.ngp.coarse_to_fine = 0.5
     return cfg
 
 

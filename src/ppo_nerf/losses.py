@@ -5,7 +5,9 @@
 - the **distortion** loss (Eq. 15), which pulls each ray's weights into one compact peak, against
   floaters and the smear of a surface along the viewing direction;
 
-and the depth loss of rays whose surface distance is known (``line_of_sight_loss``, on packed samples).
+the distortion loss on packed samples too (``packed_distortion_loss``: the occupancy grid's and the
+PPO sampler's, which keep a different number of intervals on each ray), and the depth loss of rays
+whose surface distance is known (``line_of_sight_loss``, on packed samples).
 
 Both work in a ray's normalised distance ``s`` in [0, 1] (samplers/bins.py: the contracted layout's
 measure on an unbounded scene), given as interval edges (R, K+1) beside weights (R, K). The tests hold
@@ -60,6 +62,30 @@ def distortion_loss(edges: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     pairs = 2.0 * (weights * (mid * w_before - wm_before)).sum(1)
     own = (weights ** 2 * (edges[:, 1:] - edges[:, :-1])).sum(1) / 3.0
     return (pairs + own).mean()
+
+
+def packed_distortion_loss(ray_indices: torch.Tensor, s_starts: torch.Tensor, s_ends: torch.Tensor,
+                           weights: torch.Tensor, n_rays: int) -> torch.Tensor:
+    """``distortion_loss`` on packed intervals: ray_indices (S,) sorted (``RaySamples``), each
+    interval's normalised edges s_starts, s_ends (S,) and weight (S,) -> () averaged over ``n_rays``.
+
+    Equal to ``distortion_loss`` on the dense layout with a zero weight where an interval was left
+    out, so it is the same loss whatever the sampler kept. The exclusive prefix sums restart at
+    each ray: a running sum over all samples, less its value where the ray begins (in float64, as
+    the running sum grows to the batch's whole weight)."""
+    if len(weights) == 0:
+        return weights.sum()
+    mid = 0.5 * (s_starts + s_ends)
+    wm = weights * mid
+    w_run = torch.cumsum(weights.double(), 0)
+    wm_run = torch.cumsum(wm.double(), 0)
+    order = torch.arange(len(weights), device=weights.device)
+    first = torch.full((n_rays,), len(weights) - 1, device=weights.device).scatter_reduce(
+        0, ray_indices, order, "amin")[ray_indices]  # (S,) the index of each sample's ray's first sample
+    w_before = (w_run - weights - (w_run - weights.double())[first]).to(weights.dtype)
+    wm_before = (wm_run - wm - (wm_run - wm.double())[first]).to(weights.dtype)
+    per_sample = 2.0 * weights * (mid * w_before - wm_before) + weights ** 2 * (s_ends - s_starts) / 3.0
+    return weights.new_zeros(n_rays).index_add(0, ray_indices, per_sample).mean()
 
 
 def line_of_sight_loss(samples: RaySamples, weights: torch.Tensor, depth: torch.Tensor, first: int,

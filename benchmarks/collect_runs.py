@@ -1,0 +1,112 @@
+"""One result file for a study of runs that `ppo-nerf train` and `ppo-nerf eval` already made.
+
+    python benchmarks/collect_runs.py --what "buddha, ngp-capture's regularisers" \
+        --how "ppo-nerf train --data DATA --max-time 300 --seed S FLAGS --output RUN; ppo-nerf eval --run RUN --output RUN.eval.json" \
+        --run "base=RUN_A:RUN_A.eval.json" --run "distortion=RUN_B:RUN_B.eval.json:--distortion-loss 0.002" \
+        --placeholder DATA=data/buddha --output docs/results/STUDY.json
+
+Each run's row holds its FLAGS (the last part of ``--run``), the settings its config.json saved
+(method, seed, the depth and distortion weights, coarse to fine), its steps and rays per second
+(train_summary.json) and the held-out metrics of its eval JSON, per image as well, with each
+render's colourfulness against its photo's: the mean distance of a pixel's RGB from its own grey
+(8-bit), render over photo, from the images eval saved beside its JSON (1: as colourful as the
+photo; a field that averages colours across views renders grey, near 0).
+``--placeholder NAME=PATH`` writes NAME wherever PATH appears, so no machine's folders land in the
+repository.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+from pathlib import Path
+
+import torch
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _colourfulness(path: Path) -> float:
+    import imageio.v3 as iio
+    import numpy as np
+
+    rgb = np.asarray(iio.imread(path))[..., :3].astype(np.float64)
+    return float(np.abs(rgb - rgb.mean(-1, keepdims=True)).mean())
+
+
+def _colour_ratio(data: Path, renders: Path, name: str):
+    photos = [p for p in (data / "images").glob(name + ".*")]
+    render = renders / f"{name}.png"
+    if not photos or not render.is_file():
+        return None
+    return _colourfulness(render) / max(_colourfulness(photos[0]), 1e-9)
+
+
+def _row(name: str, run: Path, metrics: Path, flags: str) -> dict:
+    summary = json.loads((run / "train_summary.json").read_text())
+    config = json.loads((run / "config.json").read_text())
+    ev = json.loads(metrics.read_text())
+    r = ev["results"]
+    renders = metrics.parent / f"{metrics.stem}_images"
+    per_image = [{**{k: im[k] for k in ("name", "psnr", "ssim", "samples_per_ray")},
+                  "colour_vs_photo": _colour_ratio(Path(config["data"]), renders, im["name"])}
+                 for im in ev["per_image"]]
+    ratios = [im["colour_vs_photo"] for im in per_image if im["colour_vs_photo"] is not None]
+    return {
+        "name": name,
+        "flags": flags,
+        "method": config["method"],
+        "seed": config["seed"],
+        "depth_loss": config["train"].get("depth_loss", 0.0),
+        "distortion_loss": config["train"].get("distortion_loss", 0.0),
+        "coarse_to_fine": config["model"]["ngp"].get("coarse_to_fine", 0.0),
+        "steps": summary.get("steps"),
+        "rays_per_second": summary.get("rays_per_second"),
+        "psnr": r["psnr"], "ssim": r["ssim"], "samples_per_ray": r["samples_per_ray"],
+        "render_seconds_per_image": r["render_seconds_per_image"],
+        "colour_vs_photo": sum(ratios) / len(ratios) if ratios else None,
+        "size": [r["width"], r["height"]],
+        "per_image": per_image,
+    }
+
+
+def _scrub(text: str, placeholders: list[tuple[str, str]]) -> str:
+    for name, path in sorted(placeholders, key=lambda p: -len(p[1])):  # the longest path first
+        text = text.replace(path, name)
+    return text
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--what", required=True, help="what the study compares")
+    ap.add_argument("--how", required=True, help="the commands that made each run, with FLAGS for its own")
+    ap.add_argument("--run", action="append", required=True, metavar="NAME=RUN:EVAL_JSON[:FLAGS]")
+    ap.add_argument("--placeholder", action="append", default=[], metavar="NAME=PATH")
+    ap.add_argument("--output", type=Path, required=True)
+    args = ap.parse_args()
+    rows, places = [], []
+    for spec in args.run:
+        name, _, paths = spec.partition("=")
+        run, metrics, flags = (paths.split(":", 2) + [""])[:3]
+        rows.append(_row(name, Path(run), Path(metrics), flags))
+    places = [tuple(p.split("=", 1)) for p in args.placeholder]
+    out = {"what": args.what, "how": args.how,
+           "machine": f"{_cpu()}, {os.cpu_count()} cores, torch {torch.__version__}; one run at a time",
+           "runs": rows}
+    text = _scrub(json.dumps(out, indent=1), places)
+    args.output.write_text(text + "\n")
+    print(f"wrote {len(rows)} runs to {args.output}")
+
+
+if __name__ == "__main__":
+    main()
