@@ -19,21 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 from pathlib import Path
 
 import torch
 
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from ppo_nerf.bench.machine import machine_info
 
 
 def _colourfulness(path: Path) -> float:
@@ -100,8 +90,7 @@ def main() -> None:
         run, metrics, flags = (paths.split(":", 2) + [""])[:3]
         rows.append(_row(name, Path(run), Path(metrics), flags))
     places = [tuple(p.split("=", 1)) for p in args.placeholder]
-    out = {"what": args.what, "how": args.how,
-           "machine": f"{_cpu()}, {os.cpu_count()} cores, torch {torch.__version__}; one run at a time",
+    out = {"what": args.what, "how": args.how, "machine": {**machine_info(), "torch": torch.__version__},
            "runs": rows}
     text = _scrub(json.dumps(out, indent=1), places)
     args.output.write_text(text + "\n")
