@@ -35,7 +35,7 @@ def _colourfulness(path: Path) -> float:
 
 
 def _colour_ratio(data: Path, renders: Path, name: str):
-    photos = [p for p in (data / "images").glob(name + ".*")]
+    photos = sorted((data / "images").glob(name + ".*"))
     render = renders / f"{name}.png"
     if not photos or not render.is_file():
         return None

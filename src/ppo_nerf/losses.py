@@ -77,13 +77,13 @@ def packed_distortion_loss(ray_indices: torch.Tensor, s_starts: torch.Tensor, s_
         return weights.sum()
     mid = 0.5 * (s_starts + s_ends)
     wm = weights * mid
-    w_run = torch.cumsum(weights.double(), 0)
-    wm_run = torch.cumsum(wm.double(), 0)
+    w_excl = torch.cumsum(weights.double(), 0) - weights.double()  # (S,) over the whole batch
+    wm_excl = torch.cumsum(wm.double(), 0) - wm.double()
     order = torch.arange(len(weights), device=weights.device)
     first = torch.full((n_rays,), len(weights) - 1, device=weights.device).scatter_reduce(
         0, ray_indices, order, "amin")[ray_indices]  # (S,) the index of each sample's ray's first sample
-    w_before = (w_run - weights - (w_run - weights.double())[first]).to(weights.dtype)
-    wm_before = (wm_run - wm - (wm_run - wm.double())[first]).to(weights.dtype)
+    w_before = (w_excl - w_excl[first]).to(weights.dtype)
+    wm_before = (wm_excl - wm_excl[first]).to(weights.dtype)
     per_sample = 2.0 * weights * (mid * w_before - wm_before) + weights ** 2 * (s_ends - s_starts) / 3.0
     return weights.new_zeros(n_rays).index_add(0, ray_indices, per_sample).mean()
 
