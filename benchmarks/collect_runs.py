@@ -6,7 +6,8 @@
         --placeholder DATA=data/buddha --output docs/results/STUDY.json
 
 Each run's row holds its FLAGS (the last part of ``--run``), the settings its config.json saved
-(method, seed, the depth and distortion weights, coarse to fine), its steps and rays per second
+(method, seed, the depth, distortion and chroma weights, coarse to fine, the appearance codes' width,
+the SH degree, the colour basis), its steps and rays per second
 (train_summary.json) and the held-out metrics of its eval JSON, per image as well, with each
 render's colourfulness against its photo's: the mean distance of a pixel's RGB from its own grey
 (8-bit), render over photo, from the images eval saved beside its JSON (1: as colourful as the
@@ -59,7 +60,11 @@ def _row(name: str, run: Path, metrics: Path, flags: str) -> dict:
         "seed": config["seed"],
         "depth_loss": config["train"].get("depth_loss", 0.0),
         "distortion_loss": config["train"].get("distortion_loss", 0.0),
+        "chroma_loss": config["train"].get("chroma_loss", 0.0),
         "coarse_to_fine": config["model"]["ngp"].get("coarse_to_fine", 0.0),
+        "appearance_dim": config["model"]["ngp"].get("appearance_dim", 0),
+        "sh_degree": config["model"]["ngp"].get("sh_degree", 4),
+        "color_basis": config["model"]["ngp"].get("color_basis", "rgb"),
         "steps": summary.get("steps"),
         "rays_per_second": summary.get("rays_per_second"),
         "psnr": r["psnr"], "ssim": r["ssim"], "samples_per_ray": r["samples_per_ray"],

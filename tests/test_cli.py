@@ -176,6 +176,31 @@ def test_coarse_to_fine_flag_sets_the_field():
     assert cfg.model.ngp.coarse_to_fine == 0.5
 
 
+def test_color_basis_flag_sets_the_field(capsys):
+    from ppo_nerf.cli import make_parser
+    from ppo_nerf.commands import build_train_config
+
+    base = ["train", "--data", "x", "--preset", "ngp-capture", "--output", "y"]
+    assert build_train_config(make_parser().parse_args(base)).model.ngp.color_basis == "rgb"
+    cfg = build_train_config(make_parser().parse_args(base + ["--color-basis", "opponent"]))
+    assert cfg.model.ngp.color_basis == "opponent"
+    with pytest.raises(SystemExit) as e:
+        main([*base, "--color-basis", "hsv"])
+    assert e.value.code == 2 and "--color-basis" in capsys.readouterr().err
+
+
+def test_chroma_loss_flag_sets_the_train_config_and_refuses_a_negative_weight(capsys):
+    from ppo_nerf.cli import make_parser
+    from ppo_nerf.commands import build_train_config
+
+    base = ["train", "--data", "x", "--preset", "ngp-capture", "--output", "y"]
+    assert build_train_config(make_parser().parse_args(base)).train.chroma_loss == 0.0
+    assert build_train_config(make_parser().parse_args(base + ["--chroma-loss", "3"])).train.chroma_loss == 3.0
+    with pytest.raises(SystemExit) as e:
+        main([*base, "--chroma-loss", "-1"])
+    assert e.value.code == 2 and "--chroma-loss" in capsys.readouterr().err
+
+
 def test_distortion_loss_flag_sets_the_train_config_and_refuses_a_negative_weight(capsys):
     from ppo_nerf.cli import make_parser
     from ppo_nerf.commands import build_train_config
@@ -190,6 +215,7 @@ def test_distortion_loss_flag_sets_the_train_config_and_refuses_a_negative_weigh
 
 
 def test_hash_grid_flags_on_the_nerf_preset_are_one_line(capsys):
-    for flags, words in ((["--coarse-to-fine", "0.5"], "--coarse-to-fine"), (["--appearance-dim", "4"], "--appearance-dim")):
+    for flags, words in ((["--coarse-to-fine", "0.5"], "--coarse-to-fine"), (["--appearance-dim", "4"], "--appearance-dim"),
+                         (["--color-basis", "opponent"], "--color-basis")):
         code, _, err = run_cli(capsys, "train", "--data", "x", "--preset", "nerf", "--output", "y", *flags)
         assert code != 0 and len(err.strip().splitlines()) == 1 and words in err and "'nerf'" in err, err

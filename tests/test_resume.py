@@ -120,6 +120,8 @@ def test_keep_every_pins_checkpoints(tiny_scene, tmp_path, small_config):
     (["--seed", "3"], "--seed"),
     (["--downscale", "2"], "--downscale"),
     (["--coarse-to-fine", "0.5"], "--coarse-to-fine"),
+    (["--color-basis", "opponent"], "--color-basis"),
+    (["--chroma-loss", "3"], "--chroma-loss"),
     (["--overwrite"], "--overwrite"),
     (["--data", "/elsewhere"], "not --data"),
 ])

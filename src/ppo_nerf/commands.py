@@ -61,7 +61,9 @@ CONFIG_FLAGS = (
     ConfigFlag("appearance_dim", "model.ngp.appearance_dim", "fixed"),
     ConfigFlag("depth_loss", "train.depth_loss", "fixed"),
     ConfigFlag("distortion_loss", "train.distortion_loss", "fixed"),
+    ConfigFlag("chroma_loss", "train.chroma_loss", "fixed"),
     ConfigFlag("coarse_to_fine", "model.ngp.coarse_to_fine", "fixed"),
+    ConfigFlag("color_basis", "model.ngp.color_basis", "fixed"),
     ConfigFlag("keep_every", "train.keep_every", "set"),
     ConfigFlag("checkpoint_seconds", "train.checkpoint_seconds", "set"),
     ConfigFlag("render_chunk", "train.render_chunk", "set"),
@@ -132,7 +134,8 @@ def default_preset(data: Path) -> tuple[str, str]:
     return "ngp-occ", "a bounded scene"
 
 
-HASH_GRID_FLAGS = {"appearance_dim": "appearance embedding", "coarse_to_fine": "hash-grid levels to open in turn"}
+HASH_GRID_FLAGS = {"appearance_dim": "appearance embedding", "coarse_to_fine": "hash-grid levels to open in turn",
+                   "color_basis": "colour basis"}
 """``train`` flags that only the hash-grid field (fields/ngp.py) reads, and what another field lacks."""
 
 

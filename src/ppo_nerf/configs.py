@@ -121,6 +121,10 @@ class TrainConfig:
     ray's samples, in the ray's normalised distance: it pulls each ray's weight into one compact
     peak, against floaters and smears along the view (0: off). On ngp-prop it comes on top of the
     proposal sampler's own (``model.sampler.proposal.distortion_weight``)."""
+    chroma_loss: float = 0.0
+    """Extra weight on each training pixel's colour error with its grey part taken out
+    (losses.chroma_loss: the error minus its mean over R, G, B): 0 is the plain mean squared
+    error; W weighs hue and saturation errors 1 + W times the brightness error (0: off)."""
     depth_rays: int = 512
     """Rays of known depth added to each step's batch when ``depth_loss`` is on."""
     depth_margin: float = 0.03

@@ -7,7 +7,8 @@
 
 the distortion loss on packed samples too (``packed_distortion_loss``: the occupancy grid's and the
 PPO sampler's, which keep a different number of intervals on each ray), and the depth loss of rays
-whose surface distance is known (``line_of_sight_loss``, on packed samples).
+whose surface distance is known (``line_of_sight_loss``, on packed samples), and a colour term
+on the rendered pixels alone (``chroma_loss``).
 
 Both work in a ray's normalised distance ``s`` in [0, 1] (samplers/bins.py: the contracted layout's
 measure on an unbounded scene), given as interval edges (R, K+1) beside weights (R, K). The tests hold
@@ -103,3 +104,12 @@ def line_of_sight_loss(samples: RaySamples, weights: torch.Tensor, depth: torch.
     off = known & ((samples.t_ends <= d * (1.0 - margin)) | (samples.t_starts >= d * (1.0 + margin)))
     stray = torch.zeros(samples.n_rays, dtype=weights.dtype, device=weights.device).index_add(0, r, weights * off)
     return stray[first:].mean()
+
+
+def chroma_loss(rgb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The mean squared colour error (R, 3) with its grey part taken out: each pixel's error minus
+    its mean over R, G, B, the part that a change of hue or saturation makes and one of brightness
+    does not. Added to the photometric loss (``train.chroma_loss``), it weighs the chroma error
+    above the luminance error, which the hash table's Adam steps otherwise follow."""
+    e = rgb - target  # (R, 3)
+    return torch.mean((e - e.mean(-1, keepdim=True)) ** 2)

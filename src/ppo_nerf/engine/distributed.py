@@ -31,7 +31,7 @@ from torch import nn
 
 from ppo_nerf import collectives
 from ppo_nerf.errors import PPONeRFError
-from ppo_nerf.losses import line_of_sight_loss, packed_distortion_loss
+from ppo_nerf.losses import chroma_loss, line_of_sight_loss, packed_distortion_loss
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import resolve_device
 from ppo_nerf.samplers.bins import unit_from_distances
@@ -106,17 +106,20 @@ class FieldStep(nn.Module):
     nothing else (the PPO agent's networks learn in their own update), and the step of a single
     process as it is."""
 
-    def __init__(self, model: Model, params: list[nn.Parameter], distortion: float = 0.0):
+    def __init__(self, model: Model, params: list[nn.Parameter], distortion: float = 0.0, chroma: float = 0.0):
         super().__init__()
         self.params = nn.ParameterList(params)
         object.__setattr__(self, "model", model)  # not a submodule: DDP must not see the sampler's weights
         self.distortion = distortion  # TrainConfig.distortion_loss
+        self.chroma = chroma  # TrainConfig.chroma_loss
 
     def forward(self, rays, background, target, progress: float, depth=None):
         """``depth``: (depth_first, depths (K,), weight, margin) where the batch's last K rays have a
         known depth (their depth loss joins the loss), else None."""
         out = self.model.training_forward(rays, background, progress)
         loss = self.model.training_loss(out, target)
+        if self.chroma > 0:
+            loss = loss + self.chroma * chroma_loss(out["rgb"], target)
         if self.distortion > 0 and len(out["weights"]) > 0:
             samples = out["ray_samples"]
             r = samples.ray_indices
@@ -133,18 +136,18 @@ class FieldStep(nn.Module):
 
 
 def field_step(model: Model, optimizer: torch.optim.Optimizer, device: torch.device, ddp: bool,
-               distortion: float = 0.0) -> nn.Module:
+               distortion: float = 0.0, chroma: float = 0.0) -> nn.Module:
     """The training step's forward over the optimiser's parameters: a ``FieldStep``, wrapped in DDP
     under torchrun (rank 0's values broadcast first; the whole model, the PPO networks and the grids
     too, is made rank 0's as well)."""
     params = [p for g in optimizer.param_groups for p in g["params"]]
     if not ddp:
-        return FieldStep(model, params, distortion)
+        return FieldStep(model, params, distortion, chroma)
     from torch.nn.parallel import DistributedDataParallel
 
     collectives.broadcast_module_(model)
     # FieldStep holds parameters only, no buffers: nothing for DDP to sync in each forward.
-    return DistributedDataParallel(FieldStep(model, params, distortion), device_ids=[device] if device.type == "cuda" else None)
+    return DistributedDataParallel(FieldStep(model, params, distortion, chroma), device_ids=[device] if device.type == "cuda" else None)
 
 
 def rank0_clock(elapsed: float, signum: Optional[int]) -> tuple[float, Optional[int]]:

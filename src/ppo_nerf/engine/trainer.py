@@ -119,7 +119,7 @@ class Trainer:
         distributed.seed_rank(world, cfg.seed, self.progress.step)
         # One path for one process and for DDP: the step's forward is a FieldStep either way.
         self.step_fn = distributed.field_step(model, self.optimizer, device, world.distributed,
-                                              cfg.train.distortion_loss)
+                                              cfg.train.distortion_loss, cfg.train.chroma_loss)
         if world.is_main:
             check_output_folder(run_dir, checkpoint_bytes(model, self.optimizer), cfg.train.keep_checkpoints + 1)
             if overwrite:

@@ -22,6 +22,9 @@ from ppo_nerf.space import SceneSpace
 MlpBackend = Literal["auto", "fused", "torch"]
 """``NGPFieldConfig.mlp_backend``'s choices."""
 
+ColorBasis = Literal["rgb", "opponent"]
+"""``NGPFieldConfig.color_basis``'s choices."""
+
 
 @dataclass
 class NGPFieldConfig(Choices):
@@ -55,6 +58,12 @@ class NGPFieldConfig(Choices):
     levels agreed on."""
     coarse_to_fine_levels: int = 4
     """Levels open from the start when ``coarse_to_fine`` is above 0."""
+    color_basis: ColorBasis = "rgb"
+    """The axes of the colour MLP's three outputs before the sigmoid: "rgb", or "opponent" (one
+    luminance and two chroma axes, an orthonormal turn of RGB, so the same functions). Adam scales
+    each weight's step by its own gradient's size: on RGB axes the luminance error, shared by the
+    three rows, sets every step, and a scene's small chroma errors barely move the rows apart (the
+    field learns grey); on opponent axes the chroma rows take full-sized steps of their own."""
 
 
 
@@ -83,6 +92,8 @@ class NGPField(nn.Module):
         else:
             self.level_weights = None
         self.dtype = compute_dtype(cfg.precision)
+        # rgb logits = z @ basis: a constant of the config, so not saved with the weights
+        self.register_buffer("color_basis", color_basis(cfg.color_basis), persistent=False)
 
     def _mlp(self, net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         """net(x) in the field's precision (the result in that dtype)."""
@@ -106,11 +117,20 @@ class NGPField(nn.Module):
         return table[camera_indices].to(like)
 
     def color_mlp_folded(self) -> nn.Sequential:
-        """The colour MLP for rays of no training image, on [SH, geo] alone: the mean code's columns
-        of the first layer folded into its bias (b + W_app @ mean). Without an embedding, the MLP itself."""
-        if self.appearance is None:
+        """The colour MLP for rays of no training image, on [SH, geo] alone, with RGB outputs: the
+        mean code's columns of the first layer folded into its bias (b + W_app @ mean), and the
+        colour basis into the last layer (W' = basis^T W, b' = basis^T b). Where neither applies,
+        the MLP itself."""
+        if self.appearance is None and self.color_basis is None:
             return self.color_mlp
         folded = copy.deepcopy(self.color_mlp)
+        if self.color_basis is not None:
+            last, basis_t = folded[-1], self.color_basis.t().to(folded[-1].weight)
+            with torch.no_grad():
+                last.weight.copy_(basis_t @ last.weight)
+                last.bias.copy_(basis_t @ last.bias)
+        if self.appearance is None:
+            return folded
         first = folded[0]
         sh = self.cfg.sh_degree ** 2
         code = slice(sh, sh + self.cfg.appearance_dim)  # the input is [SH, code, geo]
@@ -163,8 +183,21 @@ class NGPField(nn.Module):
             view = torch.cat([view, self._appearance(len(d), camera_indices, view)], -1)
         if ray_indices is not None:
             view = view[ray_indices]
-        rgb = torch.sigmoid(self._mlp(self.color_mlp, torch.cat([view, geo], -1)).float())
-        return sigma, rgb
+        logits = self._mlp(self.color_mlp, torch.cat([view, geo], -1)).float()  # (N, 3)
+        if self.color_basis is not None:
+            logits = logits @ self.color_basis
+        return sigma, torch.sigmoid(logits)
+
+
+def color_basis(kind: ColorBasis) -> Optional[torch.Tensor]:
+    """The colour MLP's output axes as rows (3, 3), in RGB: None for "rgb"; for "opponent", luminance
+    (1, 1, 1)/sqrt 3 and the chroma axes (1, -1, 0)/sqrt 2 and (1, 1, -2)/sqrt 6, orthonormal."""
+    if kind == "rgb":
+        return None
+    if kind != "opponent":
+        raise ValueError(f"color_basis must be 'rgb' or 'opponent', got {kind!r}")
+    rows = torch.tensor([[1.0, 1.0, 1.0], [1.0, -1.0, 0.0], [1.0, 1.0, -2.0]])
+    return rows / rows.norm(dim=1, keepdim=True)
 
 
 def appearance_embedding(cfg: NGPFieldConfig) -> Optional[nn.Embedding]:

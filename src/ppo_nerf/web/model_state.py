@@ -7,7 +7,8 @@ added to a config travels with no edit here; only the viewer's shaders name what
 
 The bundle's model differs from the trained one where the viewer needs it to:
 - the colour MLP takes [SH, geo] alone: an appearance embedding's mean code is folded into its
-  first bias (``NGPField.color_mlp_folded``), and the coarse-to-fine level weights into the table;
+  first bias (``NGPField.color_mlp_folded``), an opponent colour basis into its last layer, and the
+  coarse-to-fine level weights into the table;
 - float32 everywhere (the browser's reference, whatever the run trained in);
 - a proposal-sampled field has no proposal networks in the viewer: an occupancy grid distilled from
   its density skips the empty space instead (``distill_grid``), so its bundle is an occupancy model;
@@ -48,7 +49,7 @@ def bundle_grid(model: NGPModel) -> OccupancyGrid | None:
 def bundle_config(model: NGPModel, grid: OccupancyGrid | None) -> ModelConfig:
     """The config of the model the bundle holds (see the module's docstring)."""
     ngp = dataclasses.replace(model.field.cfg, appearance_dim=0, appearance_images=0, coarse_to_fine=0.0,
-                              precision="fp32")
+                              color_basis="rgb", precision="fp32")
     if isinstance(model, ProposalModel):
         sampler = SamplerConfig(kind="occupancy", occupancy=grid.cfg)
     else:
