@@ -157,14 +157,14 @@ def _add_train(sub) -> None:
                         "into one compact peak against floaters (default 0; ngp-prop has its own; on buddha 0.002 put "
                         "a wall before the nearest camera, docs/captures.md)")
     s.add_argument("--chroma-loss", type=_nonnegative_float, default=None, metavar="W",
-                   help="weigh each pixel's hue and saturation error 1 + W times its brightness error, against a "
-                        "field that learns grey (default 0: the plain squared error)")
+                   help="weigh each pixel's hue and saturation error 1 + W times its brightness error, for a capture "
+                        "that renders grey (default 0: the plain squared error; docs/captures.md)")
     s.add_argument("--coarse-to-fine", type=_share, default=None, metavar="F",
                    help="open the hash grid's levels one by one, coarsest first, over this share of the budget "
                         "(default: the preset's, 0.5 for ngp-capture, else 0: all from the start)")
     s.add_argument("--color-basis", choices=["rgb", "opponent"], default=None,
                    help="the colour MLP's output axes: rgb, or opponent (luminance and two chroma axes, the same "
-                        "colours, other Adam steps) against a field that learns grey (default: the preset's, rgb)")
+                        "colours, other Adam steps; no gain measured, docs/captures.md) (default: rgb)")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
     s.add_argument("--view", action="store_true", help="serve a live web preview that refreshes while training")
     s.add_argument("--view-every", type=_positive_float, default=15.0, help="seconds between live re-exports")

@@ -110,6 +110,7 @@ def chroma_loss(rgb: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """The mean squared colour error (R, 3) with its grey part taken out: each pixel's error minus
     its mean over R, G, B, the part that a change of hue or saturation makes and one of brightness
     does not. Added to the photometric loss (``train.chroma_loss``), it weighs the chroma error
-    above the luminance error, which the hash table's Adam steps otherwise follow."""
+    above the luminance error, which otherwise dominates a scene's error and what the field learns
+    first."""
     e = rgb - target  # (R, 3)
     return torch.mean((e - e.mean(-1, keepdim=True)) ** 2)

@@ -61,9 +61,9 @@ class NGPFieldConfig(Choices):
     color_basis: ColorBasis = "rgb"
     """The axes of the colour MLP's three outputs before the sigmoid: "rgb", or "opponent" (one
     luminance and two chroma axes, an orthonormal turn of RGB, so the same functions). Adam scales
-    each weight's step by its own gradient's size: on RGB axes the luminance error, shared by the
-    three rows, sets every step, and a scene's small chroma errors barely move the rows apart (the
-    field learns grey); on opponent axes the chroma rows take full-sized steps of their own."""
+    each weight's step by its own gradient's size, so on opponent axes the last layer's chroma rows
+    take steps of their own instead of the luminance error's. Tried against fields that render grey
+    and measured no gain on the registered room (docs/captures.md); the export folds it to RGB."""
 
 
 
