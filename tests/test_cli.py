@@ -176,42 +176,27 @@ def test_coarse_to_fine_flag_sets_the_field():
     assert cfg.model.ngp.coarse_to_fine == 0.5
 
 
-def test_color_basis_flag_sets_the_field(capsys):
+@pytest.mark.parametrize("preset, flag, value, bad, key, default, expected", [
+    ("ngp-capture", "--color-basis", "opponent", "hsv", "model.ngp.color_basis", "rgb", "opponent"),
+    ("ngp-capture", "--chroma-loss", "0", "-1", "train.chroma_loss", 3.0, 0.0),  # the preset's 3, turned off
+    ("ngp-occ", "--distortion-loss", "0.002", "-1", "train.distortion_loss", 0.0, 0.002),
+])
+def test_a_loss_or_colour_flag_sets_its_config_and_refuses_a_bad_value(capsys, preset, flag, value, bad, key,
+                                                                          default, expected):
     from ppo_nerf.cli import make_parser
     from ppo_nerf.commands import build_train_config
 
-    base = ["train", "--data", "x", "--preset", "ngp-capture", "--output", "y"]
-    assert build_train_config(make_parser().parse_args(base)).model.ngp.color_basis == "rgb"
-    cfg = build_train_config(make_parser().parse_args(base + ["--color-basis", "opponent"]))
-    assert cfg.model.ngp.color_basis == "opponent"
+    def read(cfg):
+        for part in key.split("."):
+            cfg = getattr(cfg, part)
+        return cfg
+
+    base = ["train", "--data", "x", "--preset", preset, "--output", "y"]
+    assert read(build_train_config(make_parser().parse_args(base))) == default
+    assert read(build_train_config(make_parser().parse_args(base + [flag, value]))) == expected
     with pytest.raises(SystemExit) as e:
-        main([*base, "--color-basis", "hsv"])
-    assert e.value.code == 2 and "--color-basis" in capsys.readouterr().err
-
-
-def test_chroma_loss_flag_sets_the_train_config_and_refuses_a_negative_weight(capsys):
-    from ppo_nerf.cli import make_parser
-    from ppo_nerf.commands import build_train_config
-
-    base = ["train", "--data", "x", "--preset", "ngp-capture", "--output", "y"]
-    assert build_train_config(make_parser().parse_args(base)).train.chroma_loss == 0.0
-    assert build_train_config(make_parser().parse_args(base + ["--chroma-loss", "3"])).train.chroma_loss == 3.0
-    with pytest.raises(SystemExit) as e:
-        main([*base, "--chroma-loss", "-1"])
-    assert e.value.code == 2 and "--chroma-loss" in capsys.readouterr().err
-
-
-def test_distortion_loss_flag_sets_the_train_config_and_refuses_a_negative_weight(capsys):
-    from ppo_nerf.cli import make_parser
-    from ppo_nerf.commands import build_train_config
-
-    base = ["train", "--data", "x", "--preset", "ngp-occ", "--output", "y"]
-    assert build_train_config(make_parser().parse_args(base)).train.distortion_loss == 0.0
-    cfg = build_train_config(make_parser().parse_args(base + ["--distortion-loss", "0.002"]))
-    assert cfg.train.distortion_loss == 0.002
-    with pytest.raises(SystemExit) as e:
-        main([*base, "--distortion-loss", "-1"])
-    assert e.value.code == 2 and "--distortion-loss" in capsys.readouterr().err
+        main([*base, flag, bad])
+    assert e.value.code == 2 and flag in capsys.readouterr().err
 
 
 def test_hash_grid_flags_on_the_nerf_preset_are_one_line(capsys):

@@ -181,11 +181,13 @@ def _ngp_prop() -> RunConfig:
 
 def _ngp_capture() -> RunConfig:
     """The default for real captures (unbounded scenes): ngp-occ with the depth loss on the sparse
-    depth maps process-data writes from COLMAP's points, and the hash levels opened coarse to fine
-    over half the budget (docs/captures.md: what each buys on buddha and on the registered room)."""
+    depth maps process-data writes from COLMAP's points, the hash levels opened coarse to fine
+    over half the budget, and the chroma loss against fields that render grey (docs/captures.md:
+    what each buys on buddha and on the registered room)."""
     cfg = RunConfig(method="ngp-capture", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="occupancy")))
     cfg.train.depth_loss = 0.1
     cfg.model.ngp.coarse_to_fine = 0.5
+    cfg.train.chroma_loss = 3.0
     return cfg
 
 
