@@ -93,7 +93,45 @@ def test_training_mode_samples_and_updates():
     assert agent.update(ro, model.field, torch.rand(len(rays), 3), bg, step=3) == {"ppo/explore_fraction": 0.25}  # update_every 2: no update
 
 
-@pytest.mark.parametrize("name", ["ppo-nerf", "ppo-nerf-paper"])
+def test_policy_rays_train_with_the_early_termination_inference_uses():
+    """With ``early_termination`` set, the policy's training rays drop what lies behind an opaque
+    surface, as the inference mask does; without it they keep the mask. Same rays, same draws."""
+    def train_mask(et):
+        cfg = PPOSamplerConfig(occupancy_gate=False, occupancy_state="none", explore_start=0.0, explore_end=0.0,
+                               init_rate=1 - 1e-6, early_termination=et)
+        model = ppo_model(field(), cfg).train()
+        torch.manual_seed(1)
+        samples, _ = model.sampler.sample_train(toy_rays(), model.density_fn, progress=1.0)
+        return samples.ray_indices, samples.t_starts
+
+    full, cut = train_mask(0.0), train_mask(1e-2)
+    assert len(cut[0]) < 0.8 * len(full[0])  # the toy field is dense: most rays stop early
+    by_ray = lambda r, t: {i: sorted(t[r == i].tolist()) for i in r.unique().tolist()}
+    full_rays, cut_rays = by_ray(*full), by_ray(*cut)
+    for i, ts in cut_rays.items():
+        assert ts == full_rays[i][:len(ts)], i  # what is kept is the front of the mask: dropped lies behind
+
+
+def _leaves(d, prefix=""):
+    for k, v in d.items():
+        yield from _leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else [(prefix + k, v)]
+
+
+def test_ppo_capture_is_ppo_nerf_with_what_ngp_capture_adds():
+    """ppo-capture differs from ppo-nerf in exactly the capture settings, each at ngp-capture's value,
+    and in the agent's early termination at inference, at the grid's threshold."""
+    from ppo_nerf.configs import config_to_dict, preset
+
+    ppo, cap, ngp_cap = (dict(_leaves(config_to_dict(preset(n)))) for n in ("ppo-nerf", "ppo-capture", "ngp-capture"))
+    changed = {k for k in ppo if ppo[k] != cap[k]}
+    assert changed == {"method", "train.depth_loss", "train.chroma_loss", "model.ngp.coarse_to_fine",
+                       "model.sampler.ppo.early_termination"}
+    for k in changed - {"method", "model.sampler.ppo.early_termination"}:
+        assert cap[k] == ngp_cap[k] != 0, k
+    assert cap["model.sampler.ppo.early_termination"] == ngp_cap["model.sampler.occupancy.early_termination"] > 0
+
+
+@pytest.mark.parametrize("name", ["ppo-nerf", "ppo-capture", "ppo-nerf-paper"])
 def test_ppo_presets_train_a_few_steps(tiny_scene, tmp_path, name, small_config):
     cfg = small_config(name, tiny_scene, 3, **{"model.sampler.ppo.rollout_rays": 64,
                                                 "train.target_samples_per_step": 1 << 12, "train.initial_rays": 64})

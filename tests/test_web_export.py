@@ -293,6 +293,7 @@ def test_train_view_serves_a_live_bundle(tiny_scene, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("name, modes", [("ppo-nerf", ["ppo", "occupancy", "uniform"]), ("ppo-nerf-paper", ["ppo", "uniform"]),
+                                         ("ppo-capture", ["ppo", "occupancy", "uniform"]),
                                          ("ngp-occ", ["occupancy", "uniform"]), ("ngp-uniform", ["uniform"])])
 def test_modes_follow_the_sampler(name, modes):
     from ppo_nerf.configs import preset
@@ -309,7 +310,7 @@ def test_modes_follow_the_sampler(name, modes):
     assert ("agent.actor.0.weight" in state) == name.startswith("ppo")
 
 
-@pytest.mark.parametrize("name", ["ppo-nerf", "ppo-nerf-paper", "ngp-occ", "ngp-prop", "ngp-uniform"])
+@pytest.mark.parametrize("name", ["ppo-nerf", "ppo-capture", "ppo-nerf-paper", "ngp-occ", "ngp-prop", "ngp-uniform"])
 def test_tensors_are_named_as_the_bundle_models_state_dict(name):
     """The manifest's model config builds a model whose state_dict names every tensor of the bundle (the
     critic and a grid the model does not keep are the only differences), with the same shapes."""

@@ -208,6 +208,20 @@ def _ppo_nerf() -> RunConfig:
     return RunConfig(method="ppo-nerf", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="ppo")))
 
 
+def _ppo_capture() -> RunConfig:
+    """ppo-nerf for real captures: its agent with what ngp-capture adds for them (the depth loss,
+    coarse-to-fine levels, the chroma loss), and early termination at inference, which in an
+    opaque room cuts the policy's samples by three quarters at the same PSNR (docs/captures.md)."""
+    cfg = _ppo_nerf()
+    cfg.method = "ppo-capture"
+    capture = _ngp_capture()
+    cfg.train.depth_loss = capture.train.depth_loss
+    cfg.model.ngp.coarse_to_fine = capture.model.ngp.coarse_to_fine
+    cfg.train.chroma_loss = capture.train.chroma_loss
+    cfg.model.sampler.ppo.early_termination = capture.model.sampler.occupancy.early_termination
+    return cfg
+
+
 def _ppo_nerf_paper() -> RunConfig:
     """What the paper states: state = Fourier(origin, L=10) + Fourier(direction, L=4), Eq. 1 with
     alpha=1000, beta=10, advantage R - V(s), the field trained on the sampled action; plus what any
@@ -221,7 +235,7 @@ def _ppo_nerf_paper() -> RunConfig:
 
 
 PRESETS = {"ngp-occ": _ngp_occ, "ngp-uniform": _ngp_uniform, "ngp-prop": _ngp_prop, "ngp-capture": _ngp_capture,
-           "nerf": _nerf, "ppo-nerf": _ppo_nerf, "ppo-nerf-paper": _ppo_nerf_paper}
+           "nerf": _nerf, "ppo-nerf": _ppo_nerf, "ppo-capture": _ppo_capture, "ppo-nerf-paper": _ppo_nerf_paper}
 
 
 def preset(name: str) -> RunConfig:

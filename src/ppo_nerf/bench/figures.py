@@ -23,7 +23,7 @@ from ppo_nerf.data.images import composite, to_uint8
 from ppo_nerf.eval.heat_maps import ERROR_VMAX, SAMPLES_VMAX, decode_heat_map
 
 _COLORS = {"nerf": "#7f7f7f", "ngp-uniform": "#1f77b4", "ngp-occ": "#2ca02c", "ppo-nerf": "#d62728",
-           "ppo-nerf-paper": "#ff7f0e"}
+           "ppo-nerf-paper": "#ff7f0e", "ppo-capture": "#9467bd", "ngp-capture": "#17becf", "ngp-prop": "#8c564b"}
 
 
 def _color(name: str, i: int) -> str:

@@ -103,9 +103,15 @@ class PPOSampler(Sampler):
         explore_keep = occupied if c.explore_sampler == "occupancy" else valid
         policy_keep = (greedy if c.field_mask == "greedy" else bits) & allowed
         keep = torch.where(explore[:, None], explore_keep, policy_keep)
-        if c.explore_sampler == "occupancy":
-            # Early termination on the exploration rays, exactly as the occupancy-grid sampler does.
-            keep = terminate_early(rays, starts, ends, keep, density_fn, c.occupancy.early_termination, among=explore)
+        # Early termination on the exploration rays, exactly as the occupancy-grid sampler does, and on
+        # the policy's rays as inference renders them: samples behind a surface would spend the step's
+        # sample budget, and so its rays, on intervals no render reads.
+        explore_et = c.occupancy.early_termination if c.explore_sampler == "occupancy" else 0.0
+        if explore_et == c.early_termination:
+            keep = terminate_early(rays, starts, ends, keep, density_fn, explore_et)
+        else:
+            keep = terminate_early(rays, starts, ends, keep, density_fn, explore_et, among=explore)
+            keep = terminate_early(rays, starts, ends, keep, density_fn, c.early_termination, among=~explore)
         samples = pack_dense(starts, ends, keep)
         m = min(n, c.rollout_rays)
         rollout = PPORollout(rays=rays[:m], states=states[:m], bits=bits[:m], starts=starts[:m], ends=ends[:m],

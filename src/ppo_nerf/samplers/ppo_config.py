@@ -70,7 +70,8 @@ class PPOSamplerConfig(Choices):
     inference renders) or "sampled" (the stochastic action itself, as in the paper's loop). The
     PPO reward always scores the sampled action, from the rollout's full evaluation."""
     early_termination: float = 0.0
-    """At inference, drop intervals behind transmittance below this (0: the mask alone decides)."""
+    """Drop the policy's intervals behind transmittance below this, at inference and on the policy's
+    training rays alike (0: the mask alone decides; the PPO reward always scores the mask itself)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """The PPO update."""
     occupancy: OccupancyGridConfig = field(default_factory=OccupancyGridConfig)
