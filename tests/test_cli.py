@@ -178,7 +178,7 @@ def test_coarse_to_fine_flag_sets_the_field():
 
 @pytest.mark.parametrize("preset, flag, value, bad, key, default, expected", [
     ("ngp-capture", "--color-basis", "opponent", "hsv", "model.ngp.color_basis", "rgb", "opponent"),
-    ("ngp-capture", "--chroma-loss", "0", "-1", "train.chroma_loss", 3.0, 0.0),  # the preset's 3, turned off
+    ("ngp-capture", "--chroma-loss", "3", "-1", "train.chroma_loss", 0.0, 3.0),
     ("ngp-occ", "--distortion-loss", "0.002", "-1", "train.distortion_loss", 0.0, 0.002),
 ])
 def test_a_loss_or_colour_flag_sets_its_config_and_refuses_a_bad_value(capsys, preset, flag, value, bad, key,

@@ -96,7 +96,7 @@ def test_training_with_the_depth_loss_saves_it_and_says_so_without_depth(tiny_sc
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["train"]["depth_loss"] == 0.1 and saved["method"] == "ngp-capture"
     assert saved["train"]["distortion_loss"] == 0.0 and saved["model"]["ngp"]["coarse_to_fine"] == 0.5
-    assert saved["train"]["chroma_loss"] == 3.0
+    assert saved["train"]["chroma_loss"] == 0.0
     # Blender data names no depth maps here: the run trains without the loss and says so
     train(small_config("ngp-capture", tiny_scene, 2), tmp_path / "run2")
     assert "has no depth maps" in capsys.readouterr().err
@@ -113,3 +113,6 @@ def test_train_without_preset_picks_the_default_for_the_data(tiny_scene, tmp_pat
                  "--log2-hashmap-size", "12", "--output", str(tmp_path / "run")])
     assert code == 0 and "training ngp-occ (a bounded scene" in capsys.readouterr().err
     assert json.loads((tmp_path / "run" / "config.json").read_text())["method"] == "ngp-occ"
+    code = main(["train", "--data", str(room), "--preset", "ppo-nerf", "--max-steps", "1", "--device", "cpu",
+                 "--log2-hashmap-size", "12", "--output", str(tmp_path / "run2")])
+    assert code == 0 and "--preset ppo-capture is ppo-nerf with what captures need" in capsys.readouterr().err

@@ -158,7 +158,8 @@ def _add_train(sub) -> None:
                         "a wall before the nearest camera, docs/captures.md)")
     s.add_argument("--chroma-loss", type=_nonnegative_float, default=None, metavar="W",
                    help="weigh each pixel's hue and saturation error 1 + W times its brightness error, for a capture "
-                        "that renders grey (default: the preset's, 3 for ngp-capture, else 0: the plain squared error)")
+                        "that renders grey (default 0: the plain squared error; docs/captures.md: 3 kept the stand-in room in "
+                        "colour and hid the Buddha from one buddha photo)")
     s.add_argument("--coarse-to-fine", type=_share, default=None, metavar="F",
                    help="open the hash grid's levels one by one, coarsest first, over this share of the budget "
                         "(default: the preset's, 0.5 for ngp-capture, else 0: all from the start)")

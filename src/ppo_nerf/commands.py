@@ -108,6 +108,9 @@ def build_train_config(args):
     if args.preset is None:
         args.preset, why = default_preset(Path(args.data))
         print(f"training {args.preset} ({why}; --preset chooses another)", file=sys.stderr)
+    elif args.preset in FOR_CAPTURES and default_preset(Path(args.data))[0] == "ngp-capture":
+        print(f"note: {args.data} is an unbounded capture; --preset {FOR_CAPTURES[args.preset]} is {args.preset} with "
+              f"what captures need (docs/captures.md)", file=sys.stderr)
     cfg = preset(args.preset)
     cfg.data = str(args.data)
     cfg.device = args.device
@@ -118,6 +121,10 @@ def build_train_config(args):
     _set_budget(cfg, args)
     cfg.model.ngp.precision = getattr(args, "precision", None) or "auto"
     return cfg
+
+
+FOR_CAPTURES = {"ngp-occ": "ngp-capture", "ppo-nerf": "ppo-capture"}
+"""Presets and their variants for real captures (the depth, coarse-to-fine and chroma settings)."""
 
 
 def default_preset(data: Path) -> tuple[str, str]:

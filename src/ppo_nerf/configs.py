@@ -181,13 +181,13 @@ def _ngp_prop() -> RunConfig:
 
 def _ngp_capture() -> RunConfig:
     """The default for real captures (unbounded scenes): ngp-occ with the depth loss on the sparse
-    depth maps process-data writes from COLMAP's points, the hash levels opened coarse to fine
-    over half the budget, and the chroma loss against fields that render grey (docs/captures.md:
-    what each buys on buddha and on the registered room)."""
+    depth maps process-data writes from COLMAP's points and the hash levels opened coarse to fine
+    over half the budget (docs/captures.md: what each buys on buddha and on the registered room).
+    The chroma loss is not on: it kept the stand-in room in colour, and on buddha it cost 0.4 to
+    0.7 dB on two seeds and 4.4 to 5.7 on a third, where it hid the Buddha from the nearest photo."""
     cfg = RunConfig(method="ngp-capture", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="occupancy")))
     cfg.train.depth_loss = 0.1
     cfg.model.ngp.coarse_to_fine = 0.5
-    cfg.train.chroma_loss = 3.0
     return cfg
 
 
@@ -210,14 +210,14 @@ def _ppo_nerf() -> RunConfig:
 
 def _ppo_capture() -> RunConfig:
     """ppo-nerf for real captures: its agent with what ngp-capture adds for them (the depth loss,
-    coarse-to-fine levels, the chroma loss), and early termination at inference, which in an
-    opaque room cuts the policy's samples by three quarters at the same PSNR (docs/captures.md)."""
+    coarse-to-fine levels), and early termination at inference and on the policy's
+    training rays: on the registered room, without it, those rays took 35-40 samples where the
+    grid's take 8-11, the step a quarter of the rays, and the field 0.7-1.8 dB less (docs/captures.md)."""
     cfg = _ppo_nerf()
     cfg.method = "ppo-capture"
     capture = _ngp_capture()
     cfg.train.depth_loss = capture.train.depth_loss
     cfg.model.ngp.coarse_to_fine = capture.model.ngp.coarse_to_fine
-    cfg.train.chroma_loss = capture.train.chroma_loss
     cfg.model.sampler.ppo.early_termination = capture.model.sampler.occupancy.early_termination
     return cfg
 
