@@ -124,7 +124,7 @@ def build_train_config(args):
 
 
 FOR_CAPTURES = {"ngp-occ": "ngp-capture", "ppo-nerf": "ppo-capture"}
-"""Presets and their variants for real captures (the depth, coarse-to-fine and chroma settings)."""
+"""Presets and their variants for real captures (the depth loss, the levels opened coarse to fine)."""
 
 
 def default_preset(data: Path) -> tuple[str, str]:

@@ -212,7 +212,8 @@ def _ppo_capture() -> RunConfig:
     """ppo-nerf for real captures: its agent with what ngp-capture adds for them (the depth loss,
     coarse-to-fine levels), and early termination at inference and on the policy's
     training rays: on the registered room, without it, those rays took 35-40 samples where the
-    grid's take 8-11, the step a quarter of the rays, and the field 0.7-1.8 dB less (docs/captures.md)."""
+    grid's take 8-11, the step a quarter of the rays, and the field 0.7-1.8 dB less (two seeds, both
+    with the chroma loss 3: without it this preset rendered the room grey on seed 0; docs/captures.md)."""
     cfg = _ppo_nerf()
     cfg.method = "ppo-capture"
     capture = _ngp_capture()
