@@ -204,3 +204,27 @@ def test_hash_grid_flags_on_the_nerf_preset_are_one_line(capsys):
                          (["--color-basis", "opponent"], "--color-basis")):
         code, _, err = run_cli(capsys, "train", "--data", "x", "--preset", "nerf", "--output", "y", *flags)
         assert code != 0 and len(err.strip().splitlines()) == 1 and words in err and "'nerf'" in err, err
+
+
+@pytest.mark.parametrize("preset, key", [("ngp-capture", "model.sampler.occupancy.cull_unseen"),
+                                         ("ppo-capture", "model.sampler.ppo.occupancy.cull_unseen"),
+                                         ("ngp-occ", "model.sampler.occupancy.cull_unseen")])
+def test_cull_unseen_flag_sets_the_grid_the_preset_has(preset, key):
+    from ppo_nerf.cli import make_parser
+    from ppo_nerf.commands import _get, build_train_config
+
+    base = ["train", "--data", "x", "--preset", preset, "--output", "y"]
+    assert _get(build_train_config(make_parser().parse_args(base)), key) is False  # off in every preset
+    for flag, expected in (("--cull-unseen", True), ("--no-cull-unseen", False)):
+        assert _get(build_train_config(make_parser().parse_args(base + [flag])), key) is expected
+
+
+def test_cull_unseen_cannot_change_on_resume(capsys, tmp_path):
+    from ppo_nerf.configs import preset
+    from ppo_nerf.pipeline import save_config
+
+    cfg = preset("ngp-capture")
+    cfg.data = str(tmp_path)
+    save_config(tmp_path / "run", cfg)
+    code, _, err = run_cli(capsys, "train", "--resume", str(tmp_path / "run"), "--cull-unseen")
+    assert code != 0 and "--cull-unseen False; it cannot change on resume" in err

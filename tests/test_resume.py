@@ -34,12 +34,15 @@ def _interrupt_at(k: int, signum: int = signal.SIGINT):
     return on_step
 
 
-@pytest.mark.parametrize("name", ["ppo-nerf", "ngp-occ", "ngp-prop"])
-def test_interrupted_and_resumed_equals_uninterrupted(tiny_scene, tmp_path, small_config, name):
+@pytest.mark.parametrize("name, cull", [("ppo-nerf", False), ("ngp-occ", False), ("ngp-prop", False),
+                                        ("ngp-occ", True)])
+def test_interrupted_and_resumed_equals_uninterrupted(tiny_scene, tmp_path, small_config, name, cull):
     # the grid refreshes and the PPO agent updates before and after the interruption
     overrides = {"model.sampler.occupancy.update_every": 4, "model.sampler.ppo.occupancy.update_every": 4,
                  "model.sampler.occupancy.warmup_steps": 8, "model.sampler.ppo.occupancy.warmup_steps": 8,
                  "train.checkpoint_every": 5, "model.sampler.ppo.rollout_rays": 64}
+    if cull:  # the grid keeps the cells no camera sees empty (--cull-unseen): fine enough that some are
+        overrides.update({"model.sampler.occupancy.cull_unseen": True, "model.sampler.occupancy.resolution": 64})
     whole = train(small_config(name, tiny_scene, STEPS, **overrides), tmp_path / "whole", quiet=True)
     assert whole["stopped_by"] == "max_steps"
 
@@ -60,6 +63,10 @@ def test_interrupted_and_resumed_equals_uninterrupted(tiny_scene, tmp_path, smal
             assert torch.equal(a[k], b[k]), k
     sessions = load_config(tmp_path / "split").sessions
     assert [s["from_step"] for s in sessions] == [0, 11] and [s["resumed"] for s in sessions] == [False, True]
+    if cull:  # the mask is not saved: the resumed session marked the same cells again
+        log = (tmp_path / "split" / "train_log.jsonl").read_text().splitlines()
+        unseen = [json.loads(line)["sampler/unseen_fraction"] for line in log if "unseen_fraction" in line]
+        assert len(unseen) == 2 and unseen[0] == unseen[1] > 0
 
 
 def test_checkpoint_holds_the_training_state_and_its_sidecar(tiny_scene, tmp_path, small_config):

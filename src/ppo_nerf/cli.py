@@ -166,6 +166,9 @@ def _add_train(sub) -> None:
     s.add_argument("--color-basis", choices=["rgb", "opponent"], default=None,
                    help="the colour MLP's output axes: rgb, or opponent (luminance and two chroma axes, the same "
                         "colours, other Adam steps; no gain measured, docs/captures.md) (default: rgb)")
+    s.add_argument("--cull-unseen", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep the occupancy grid's cells that no training camera sees empty (default: off; on buddha "
+                        "and the room it changed no held-out pixel, docs/captures.md)")
     s.add_argument("--overwrite", action="store_true", help="train into an --output that already holds a run")
     s.add_argument("--view", action="store_true", help="serve a live web preview that refreshes while training")
     s.add_argument("--view-every", type=_positive_float, default=15.0, help="seconds between live re-exports")

@@ -64,6 +64,8 @@ CONFIG_FLAGS = (
     ConfigFlag("chroma_loss", "train.chroma_loss", "fixed"),
     ConfigFlag("coarse_to_fine", "model.ngp.coarse_to_fine", "fixed"),
     ConfigFlag("color_basis", "model.ngp.color_basis", "fixed"),
+    ConfigFlag("cull_unseen", "model.sampler.occupancy.cull_unseen", "fixed"),  # whichever grid the preset has
+    ConfigFlag("cull_unseen", "model.sampler.ppo.occupancy.cull_unseen", "fixed"),
     ConfigFlag("keep_every", "train.keep_every", "set"),
     ConfigFlag("checkpoint_seconds", "train.checkpoint_seconds", "set"),
     ConfigFlag("render_chunk", "train.render_chunk", "set"),

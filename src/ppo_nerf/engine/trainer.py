@@ -51,6 +51,7 @@ from ppo_nerf.fields.precision import describe, resolve_precision
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import build_model, fit_to_scene, model_state, restore_model, save_config
+from ppo_nerf.samplers.visibility import cells_seen
 from ppo_nerf.sizes import render_chunk, training_sizes
 
 
@@ -142,6 +143,10 @@ class Trainer:
         self.saver = Checkpointer(cfg.train, self.progress, self.log)
         if cfg.model.field_type == "ngp":  # in the log, not on stderr: a user's error stays one line there
             self.log.line({"step": self.progress.step, "precision": describe(cfg.model.ngp.precision, device)})
+        if model.grid is not None and model.grid.cfg.cull_unseen:  # again on resume: the mask is not saved
+            seen = cells_seen(model.space, model.grid.cfg.resolution, train_data.cameras.to(device)) > 0
+            model.grid.mark_unseen(seen)
+            self.log.line({"step": self.progress.step, "sampler/unseen_fraction": 1.0 - seen.float().mean().item()})
         tc = cfg.train  # the sizes this device got (sizes.py), in the log beside the precision
         self.log.line({"step": self.progress.step, "sizes": {"target_samples_per_step": tc.target_samples_per_step,
                                                              "max_rays": tc.max_rays,

@@ -3,7 +3,8 @@
 ``OccupancyGrid`` is the estimator: a 128^3 grid over the scene box (over all of space contracted,
 in an unbounded scene) holding an EMA of each cell's opacity, refreshed from the field's density
 by the training loop (``update``). The model owns it; the samplers that read it (this one, the PPO
-agent's, the transmittance rule) hold a reference.
+agent's, the transmittance rule) hold a reference. With ``cull_unseen`` (``train --cull-unseen``), the
+cells that no training camera sees stay empty (``mark_unseen``, samplers/visibility.py).
 
 ``OccupancyGridSampler`` is Instant-NGP's sampler over it: uniform intervals whose midpoints fall
 in empty cells are skipped, and a ray stops once its transmittance drops below 1e-4 (early ray
@@ -48,6 +49,17 @@ class OccupancyGridConfig:
     """Drop samples once the transmittance in front of them falls below this (0 disables)."""
     chunk: int = 1 << 18
     """Points per density evaluation when updating the grid (bounds memory)."""
+    cull_unseen: bool = False
+    """Mark the cells that no training camera sees empty for the whole run (instant-ngp's and
+    nerfacc's ``mark_invisible_cells``): no training ray supervises them, so whatever density the hash
+    grid's collisions leave there would show as floaters in views from elsewhere (samplers/visibility.py)."""
+
+
+def cell_ijk(idx: torch.Tensor, resolution: int) -> torch.Tensor:
+    """The inverse of ``OccupancyGrid.cell_index``: flat cell indices (N,) -> their (i, j, k) (N, 3)
+    as floats, i along x."""
+    r = resolution
+    return torch.stack([idx // (r * r), (idx // r) % r, idx % r], -1).float()
 
 
 class OccupancyGrid(nn.Module):
@@ -64,6 +76,14 @@ class OccupancyGrid(nn.Module):
         r = cfg.resolution
         self.register_buffer("occs", torch.zeros(r ** 3))  # (r^3,) EMA of opacity per cell
         self.register_buffer("binary", torch.ones(r ** 3, dtype=torch.bool))
+        # The cells that may be occupied (``mark_unseen``): not saved, as the training cameras decide it
+        # and the trainer marks it again on resume; ``binary`` (saved) has it applied already.
+        self.register_buffer("seen", torch.ones(r ** 3, dtype=torch.bool), persistent=False)
+
+    def mark_unseen(self, seen: torch.Tensor) -> None:
+        """Keep the cells where ``seen`` (r^3,) bool is False empty from now on (visibility.cells_seen)."""
+        self.seen.copy_(seen)
+        self.binary &= self.seen
 
     def cell_index(self, x: torch.Tensor) -> torch.Tensor:
         """Flat cell index of world points (N, 3) -> (N,) long; points outside are clamped."""
@@ -89,9 +109,8 @@ class OccupancyGrid(nn.Module):
         return occupied, alpha
 
     def _cell_centres_jittered(self, idx: torch.Tensor) -> torch.Tensor:
-        r = self.cfg.resolution
-        ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], -1).float()
-        u = (ijk + torch.rand_like(ijk)) / r
+        ijk = cell_ijk(idx, self.cfg.resolution)
+        u = (ijk + torch.rand_like(ijk)) / self.cfg.resolution
         return self.space.from_unit(u)
 
     @torch.no_grad()
@@ -121,7 +140,11 @@ class OccupancyGrid(nn.Module):
         self.occs.mul_(self.cfg.ema_decay)
         self.occs.scatter_reduce_(0, idx, new, reduce="amax")
         collectives.all_reduce_(self.occs, "max")
-        self.binary.copy_(self.occs > self.occs.mean().clamp(max=self.cfg.threshold))  # a tensor: no host sync
+        if self.cfg.cull_unseen:  # the mean over the cells that may be occupied, as tensors: no host sync
+            mean = (self.occs * self.seen).sum() / self.seen.sum().clamp_min(1)
+            self.binary.copy_((self.occs > mean.clamp(max=self.cfg.threshold)) & self.seen)
+        else:
+            self.binary.copy_(self.occs > self.occs.mean().clamp(max=self.cfg.threshold))
 
     def update(self, step: int, density_fn: DensityFn) -> dict[str, torch.Tensor]:
         """The training loop's call after each optimiser step: a refresh every ``update_every`` steps
