@@ -7,7 +7,7 @@
 
 Each run's row holds its FLAGS (the last part of ``--run``), the settings its config.json saved
 (method, seed, the depth, distortion and chroma weights, coarse to fine, the appearance codes' width,
-the SH degree, the colour basis, whether the grid kept unseen cells empty), its steps and rays per second
+the SH degree, the colour basis, whether the grid kept unseen cells empty, the learning rate's final factor), its steps and rays per second
 (train_summary.json) and the held-out metrics of its eval JSON, per image as well, with each
 render's colourfulness against its photo's: the mean distance of a pixel's RGB from its own grey
 (8-bit), render over photo, from the images eval saved beside its JSON (1: as colourful as the
@@ -66,6 +66,7 @@ def _row(name: str, run: Path, metrics: Path, flags: str) -> dict:
         "sh_degree": config["model"]["ngp"].get("sh_degree", 4),
         "color_basis": config["model"]["ngp"].get("color_basis", "rgb"),
         "cull_unseen": config["model"]["sampler"]["occupancy"].get("cull_unseen", False),
+        "lr_final_factor": config["train"].get("lr_final_factor", 0.03),
         "steps": summary.get("steps"),
         "rays_per_second": summary.get("rays_per_second"),
         "psnr": r["psnr"], "ssim": r["ssim"], "samples_per_ray": r["samples_per_ray"],

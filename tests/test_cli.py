@@ -180,6 +180,8 @@ def test_coarse_to_fine_flag_sets_the_field():
     ("ngp-capture", "--color-basis", "opponent", "hsv", "model.ngp.color_basis", "rgb", "opponent"),
     ("ngp-capture", "--chroma-loss", "3", "-1", "train.chroma_loss", 0.0, 3.0),
     ("ngp-occ", "--distortion-loss", "0.002", "-1", "train.distortion_loss", 0.0, 0.002),
+    ("ngp-occ", "--lr-final-factor", "0.3", "0", "train.lr_final_factor", 0.03, 0.3),
+    ("nerf", "--lr-final-factor", "1", "1.5", "train.lr_final_factor", 0.1, 1.0),
 ])
 def test_a_loss_or_colour_flag_sets_its_config_and_refuses_a_bad_value(capsys, preset, flag, value, bad, key,
                                                                           default, expected):

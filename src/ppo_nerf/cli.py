@@ -54,6 +54,13 @@ def _share(text: str) -> float:
     return v
 
 
+def _factor(text: str) -> float:
+    v = float(text)
+    if not 0 < v <= 1:
+        raise argparse.ArgumentTypeError(f"expected a factor in (0, 1], got {text}")
+    return v
+
+
 def _add_server_args(s: argparse.ArgumentParser) -> None:
     s.add_argument("--host", default="127.0.0.1", help="address the viewer server binds (default: loopback only)")
     s.add_argument("--port", type=int, default=7007, help="port of the viewer server")
@@ -160,6 +167,9 @@ def _add_train(sub) -> None:
                    help="weigh each pixel's hue and saturation error 1 + W times its brightness error, for a capture "
                         "that renders grey (default 0: the plain squared error; docs/captures.md: 3 kept the stand-in room in "
                         "colour and hid the Buddha from one buddha photo)")
+    s.add_argument("--lr-final-factor", type=_factor, default=None, metavar="F",
+                   help="the learning rate decays to F times its start over the budget (default: the preset's, "
+                        "0.03 for the hash-grid presets; docs/captures.md: 0.3 on the room)")
     s.add_argument("--coarse-to-fine", type=_share, default=None, metavar="F",
                    help="open the hash grid's levels one by one, coarsest first, over this share of the budget "
                         "(default: the preset's, 0.5 for ngp-capture, else 0: all from the start)")

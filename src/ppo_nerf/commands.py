@@ -62,6 +62,7 @@ CONFIG_FLAGS = (
     ConfigFlag("depth_loss", "train.depth_loss", "fixed"),
     ConfigFlag("distortion_loss", "train.distortion_loss", "fixed"),
     ConfigFlag("chroma_loss", "train.chroma_loss", "fixed"),
+    ConfigFlag("lr_final_factor", "train.lr_final_factor", "fixed"),
     ConfigFlag("coarse_to_fine", "model.ngp.coarse_to_fine", "fixed"),
     ConfigFlag("color_basis", "model.ngp.color_basis", "fixed"),
     ConfigFlag("cull_unseen", "model.sampler.occupancy.cull_unseen", "fixed"),  # whichever grid the preset has
