@@ -7,8 +7,9 @@
 
 Each run's row holds its FLAGS (the last part of ``--run``), the settings its config.json saved
 (method, seed, the depth, distortion and chroma weights, coarse to fine, the appearance codes' width,
-the SH degree, the colour basis, whether the grid kept unseen cells empty, the learning rate's final factor), its steps and rays per second
-(train_summary.json) and the held-out metrics of its eval JSON, per image as well, with each
+the SH degree, the colour basis, whether the grid kept unseen cells empty, the learning rate's
+final factor), its steps and rays per second (train_summary.json), its validation PSNR along the
+way (train_log.jsonl) and the held-out metrics of its eval JSON, per image as well, with each
 render's colourfulness against its photo's: the mean distance of a pixel's RGB from its own grey
 (8-bit), render over photo, from the images eval saved beside its JSON (1: as colourful as the
 photo; a field that averages colours across views renders grey, near 0).
@@ -43,6 +44,15 @@ def _colour_ratio(data: Path, renders: Path, name: str):
     return _colourfulness(render) / max(_colourfulness(photos[0]), 1e-9)
 
 
+def _val_curve(run: Path) -> list:
+    """[step, validation PSNR] of every validation the run's train_log.jsonl holds."""
+    log = run / "train_log.jsonl"
+    if not log.is_file():
+        return []
+    rows = (json.loads(line) for line in log.read_text().splitlines() if line.strip())
+    return [[r["step"], round(r["val_psnr"], 3)] for r in rows if "val_psnr" in r]
+
+
 def _row(name: str, run: Path, metrics: Path, flags: str) -> dict:
     summary = json.loads((run / "train_summary.json").read_text())
     config = json.loads((run / "config.json").read_text())
@@ -74,6 +84,7 @@ def _row(name: str, run: Path, metrics: Path, flags: str) -> dict:
         "colour_vs_photo": sum(ratios) / len(ratios) if ratios else None,
         "size": [r["width"], r["height"]],
         "per_image": per_image,
+        "val_psnr_curve": _val_curve(run),
     }
 
 

@@ -95,6 +95,7 @@ def test_training_with_the_depth_loss_saves_it_and_says_so_without_depth(tiny_sc
     assert summary["steps"] == 6 and np.isfinite(summary["final_val_psnr"])
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["train"]["depth_loss"] == 0.1 and saved["method"] == "ngp-capture"
+    assert saved["train"]["lr_final_factor"] == 0.3  # a capture's colour forms late (docs/captures.md)
     assert saved["train"]["distortion_loss"] == 0.0 and saved["model"]["ngp"]["coarse_to_fine"] == 0.5
     assert saved["train"]["chroma_loss"] == 0.0
     # Blender data names no depth maps here: the run trains without the loss and says so

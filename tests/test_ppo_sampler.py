@@ -124,7 +124,8 @@ def test_ppo_capture_is_ppo_nerf_with_what_ngp_capture_adds():
 
     ppo, cap, ngp_cap = (dict(_leaves(config_to_dict(preset(n)))) for n in ("ppo-nerf", "ppo-capture", "ngp-capture"))
     changed = {k for k in ppo if ppo[k] != cap[k]}
-    assert changed == {"method", "train.depth_loss", "model.ngp.coarse_to_fine", "model.sampler.ppo.early_termination"}
+    assert changed == {"method", "train.depth_loss", "model.ngp.coarse_to_fine", "train.lr_final_factor",
+                       "model.sampler.ppo.early_termination"}
     for k in changed - {"method", "model.sampler.ppo.early_termination"}:
         assert cap[k] == ngp_cap[k] != 0, k
     assert cap["model.sampler.ppo.early_termination"] == ngp_cap["model.sampler.occupancy.early_termination"] > 0

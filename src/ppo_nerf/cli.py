@@ -168,8 +168,8 @@ def _add_train(sub) -> None:
                         "that renders grey (default 0: the plain squared error; docs/captures.md: 3 kept the stand-in room in "
                         "colour and hid the Buddha from one buddha photo)")
     s.add_argument("--lr-final-factor", type=_factor, default=None, metavar="F",
-                   help="the learning rate decays to F times its start over the budget (default: the preset's, "
-                        "0.03 for the hash-grid presets; docs/captures.md: 0.3 on the room)")
+                   help="the learning rate decays to F times its start over the budget (default: the preset's: 0.3 for the "
+                        "two capture presets, whose colour forms late, 0.1 for nerf, else 0.03; docs/captures.md)")
     s.add_argument("--coarse-to-fine", type=_share, default=None, metavar="F",
                    help="open the hash grid's levels one by one, coarsest first, over this share of the budget "
                         "(default: the preset's, 0.5 for ngp-capture, else 0: all from the start)")

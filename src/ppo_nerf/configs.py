@@ -182,12 +182,16 @@ def _ngp_prop() -> RunConfig:
 def _ngp_capture() -> RunConfig:
     """The default for real captures (unbounded scenes): ngp-occ with the depth loss on the sparse
     depth maps process-data writes from COLMAP's points and the hash levels opened coarse to fine
-    over half the budget (docs/captures.md: what each buys on buddha and on the registered room).
+    over half the budget (docs/captures.md: what each buys on buddha and on the registered room),
+    and a learning rate that decays to 0.3x its start, not 0.03x: a capture's colour forms late,
+    after the finest levels open, and at 0.03x the rate had died by then, so the room rendered grey
+    on three seeds of five; at 0.3x it kept its colour on all five, and buddha gained too.
     The chroma loss is not on: it kept the stand-in room in colour, and on buddha it cost 0.4 to
     0.7 dB on two seeds and 4.4 to 5.7 on a third, where it hid the Buddha from the nearest photo."""
     cfg = RunConfig(method="ngp-capture", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="occupancy")))
     cfg.train.depth_loss = 0.1
     cfg.model.ngp.coarse_to_fine = 0.5
+    cfg.train.lr_final_factor = 0.3
     return cfg
 
 
@@ -210,7 +214,8 @@ def _ppo_nerf() -> RunConfig:
 
 def _ppo_capture() -> RunConfig:
     """ppo-nerf for real captures: its agent with what ngp-capture adds for them (the depth loss,
-    coarse-to-fine levels), and early termination at inference and on the policy's
+    coarse-to-fine levels, the learning rate's slower decay: without it the room rendered grey on
+    both seeds tried), and early termination at inference and on the policy's
     training rays: on the registered room, without it, those rays took 35-40 samples where the
     grid's take 8-11, the step a quarter of the rays, and the field 0.7-1.8 dB less (two seeds, both
     with the chroma loss 3: without it this preset rendered the room grey on seed 0; docs/captures.md)."""
@@ -219,6 +224,7 @@ def _ppo_capture() -> RunConfig:
     capture = _ngp_capture()
     cfg.train.depth_loss = capture.train.depth_loss
     cfg.model.ngp.coarse_to_fine = capture.model.ngp.coarse_to_fine
+    cfg.train.lr_final_factor = capture.train.lr_final_factor
     cfg.model.sampler.ppo.early_termination = capture.model.sampler.occupancy.early_termination
     return cfg
 
