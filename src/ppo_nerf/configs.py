@@ -185,7 +185,8 @@ def _ngp_capture() -> RunConfig:
     over half the budget (docs/captures.md: what each buys on buddha and on the registered room),
     and a learning rate that decays to 0.3x its start, not 0.03x: a capture's colour forms late,
     after the finest levels open, and at 0.03x the rate had died by then, so the room rendered grey
-    on three seeds of five; at 0.3x it kept its colour on all five, and buddha gained too.
+    on three seeds of five; at 0.3x it kept its colour on all five, and buddha moved within a
+    seed's spread.
     The chroma loss is not on: it kept the stand-in room in colour, and on buddha it cost 0.4 to
     0.7 dB on two seeds and 4.4 to 5.7 on a third, where it hid the Buddha from the nearest photo."""
     cfg = RunConfig(method="ngp-capture", model=ModelConfig(field_type="ngp", sampler=SamplerConfig(kind="occupancy")))
@@ -215,7 +216,7 @@ def _ppo_nerf() -> RunConfig:
 def _ppo_capture() -> RunConfig:
     """ppo-nerf for real captures: its agent with what ngp-capture adds for them (the depth loss,
     coarse-to-fine levels, the learning rate's slower decay: without it the room rendered grey on
-    both seeds tried), and early termination at inference and on the policy's
+    three runs of three), and early termination at inference and on the policy's
     training rays: on the registered room, without it, those rays took 35-40 samples where the
     grid's take 8-11, the step a quarter of the rays, and the field 0.7-1.8 dB less (two seeds, both
     with the chroma loss 3: without it this preset rendered the room grey on seed 0; docs/captures.md)."""
