@@ -12,10 +12,14 @@ import traceback
 from pathlib import Path
 from typing import Optional, Sequence
 
-from ppo_nerf import exit_codes
-from ppo_nerf.commands import (cmd_bench, cmd_demo, cmd_eval, cmd_export, cmd_make_scene, cmd_process_data,
+from ppo_nerf import allocator
+
+allocator.request_huge_pages()  # before anything imports torch: torch reads it once (allocator.py)
+
+from ppo_nerf import exit_codes  # noqa: E402
+from ppo_nerf.commands import (cmd_bench, cmd_demo, cmd_eval, cmd_export, cmd_make_scene, cmd_process_data,  # noqa: E402
                                cmd_render, cmd_samplers, cmd_train, cmd_view)
-from ppo_nerf.errors import PPONeRFError, TrainingError
+from ppo_nerf.errors import PPONeRFError, TrainingError  # noqa: E402
 
 
 

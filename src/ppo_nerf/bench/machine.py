@@ -8,6 +8,8 @@ import subprocess
 from pathlib import Path
 from typing import Optional
 
+from ppo_nerf.allocator import huge_pages_state
+
 PROJECT_ROOT = Path(__file__).resolve().parents[3]
 """The checkout this package is installed from (src/ppo_nerf/bench/ -> the repository)."""
 
@@ -38,6 +40,7 @@ def machine_info() -> dict:
             info["cpu_model"] = model
     except OSError:
         pass
+    info["huge_pages"] = huge_pages_state()
     return info
 
 

@@ -48,6 +48,8 @@ def _facts(results: dict, recs: list[dict]) -> list[str]:
     if (results.get("nproc") or 1) > 1:
         budget += f" in {results['nproc']} data-parallel processes (torchrun)"
     git = results.get("git_commit") or {}
+    pages = m.get("huge_pages") or {}  # allocator.py; absent from results written before it
+    huge = "" if not pages else f", huge pages {'on' if pages.get('in_use') else 'off'}"
     dev_text = d.get("cuda_device") or m.get("cpu_model") or m.get("processor")
     views = sorted({r["eval_views"] for r in recs if r.get("eval_views") is not None})
     split_views = sorted({r["eval_views_in_split"] for r in recs if r.get("eval_views_in_split") is not None})
@@ -57,7 +59,7 @@ def _facts(results: dict, recs: list[dict]) -> list[str]:
             f"{', '.join(map(str, views)) or '-'} of {', '.join(map(str, split_views)) or '-'} test views.",
             "",
             f"Machine: {m['platform']}, {m.get('cpu_count')} CPUs, torch {results['torch']} "
-            f"({m.get('torch_threads')} threads); commit {git.get('commit', 'unknown')}"
+            f"({m.get('torch_threads')} threads{huge}); commit {git.get('commit', 'unknown')}"
             + (" (with uncommitted changes)" if git.get("dirty") else "") + ".",
             "", "Command:", "", "```", results["command"], "```", ""]
 
