@@ -4,6 +4,7 @@ run records what it had."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -54,7 +55,7 @@ def _variable_when_torch_is_imported(env_value: str | None) -> str:
         import torch  # where the CLI's own import did not: a command imports it later
         print(seen[0])
     """)
-    env = {k: v for k, v in __import__("os").environ.items() if k != allocator.VARIABLE}
+    env = {k: v for k, v in os.environ.items() if k != allocator.VARIABLE}
     if env_value is not None:
         env[allocator.VARIABLE] = env_value
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=120)

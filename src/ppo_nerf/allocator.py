@@ -9,8 +9,8 @@ in the kernel. With ``THP_MEM_ALLOC_ENABLE=1`` torch's CPU allocator aligns ever
 2 MB. docs/benchmarks.md ("Huge pages") has what it buys.
 
 torch reads the variable once, at its first CPU allocation (which may come as early as its own
-import), so the request must come before torch is imported: ``ppo_nerf.cli`` imports this module first, and child processes (bench's runs, torchrun's
-workers) inherit the variable. A user's own ``THP_MEM_ALLOC_ENABLE`` wins (0 turns it off). The
+import), so the request must come before torch is imported: ``ppo_nerf.cli`` imports this module
+first, and child processes (bench's runs, torchrun's workers) inherit the variable. A user's own ``THP_MEM_ALLOC_ENABLE`` wins (0 turns it off). The
 kernel honours the request where ``/sys/kernel/mm/transparent_hugepage/enabled`` is ``madvise`` or
 ``always``; elsewhere (``never``, not Linux) nothing changes. CUDA tensors are not affected.
 """

@@ -144,7 +144,8 @@ class Trainer:
         self.saver = Checkpointer(cfg.train, self.progress, self.log)
         if cfg.model.field_type == "ngp":  # in the log, not on stderr: a user's error stays one line there
             self.log.line({"step": self.progress.step, "precision": describe(cfg.model.ngp.precision, device)})
-        self.log.line({"step": self.progress.step, "huge_pages": huge_pages_state()})
+        self.huge_pages = huge_pages_state()  # fixed for the process: torch read it at its first allocation
+        self.log.line({"step": self.progress.step, "huge_pages": self.huge_pages})
         if model.grid is not None and model.grid.cfg.cull_unseen:  # again on resume: the mask is not saved
             seen = cells_seen(model.space, model.grid.cfg.resolution, train_data.cameras.to(device)) > 0
             model.grid.mark_unseen(seen)
@@ -293,7 +294,7 @@ class Trainer:
                    "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
                    "device": str(self.device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
                    "checkpoint": str(self.last_saved) if self.last_saved else None,
-                   "world_size": self.world.world_size, "huge_pages": huge_pages_state()["in_use"],
+                   "world_size": self.world.world_size, "huge_pages": self.huge_pages["in_use"],
                    **self.saver.summary()}
         self.log.line({"summary": summary})
         if main:
