@@ -8,7 +8,7 @@
 Each run's row holds its FLAGS (the last part of ``--run``), the settings its config.json saved
 (method, seed, the depth, distortion and chroma weights, coarse to fine, the appearance codes' width,
 the SH degree, the colour basis, whether the grid kept unseen cells empty, the learning rate's
-final factor), its steps, rays per second and huge pages (train_summary.json), its validation PSNR along the
+final factor), its steps, rays per second, huge pages and MLP kernel (train_summary.json), its validation PSNR along the
 way (train_log.jsonl) and the held-out metrics of its eval JSON, per image as well, with each
 render's colourfulness against its photo's: the mean distance of a pixel's RGB from its own grey
 (8-bit), render over photo, from the images eval saved beside its JSON (1: as colourful as the
@@ -80,6 +80,8 @@ def _row(name: str, run: Path, metrics: Path, flags: str) -> dict:
         "steps": summary.get("steps"),
         "rays_per_second": summary.get("rays_per_second"),
         "huge_pages": summary.get("huge_pages"),  # None: a run from before allocator.py
+        "mlp_backend": config["model"]["ngp"].get("mlp_backend", "auto"),
+        "mlp_kernel": summary.get("mlp_kernel"),  # what ran; None: a run from before the summary said it
         "psnr": r["psnr"], "ssim": r["ssim"], "samples_per_ray": r["samples_per_ray"],
         "render_seconds_per_image": r["render_seconds_per_image"],
         "colour_vs_photo": sum(ratios) / len(ratios) if ratios else None,

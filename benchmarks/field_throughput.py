@@ -4,7 +4,8 @@ One training step = hash encode 2^16 random points + density MLP (32 -> 64 -> 16
 first output is density) + colour MLP (16 SH + 16 geo -> 64 -> 64 -> 3, sigmoid) + MSE
 backward + Adam step (lr 1e-2, betas (0.9, 0.99), grid eps 1e-15, as the trainer builds it).
 Median of ``--steps`` steps after ``--warmup`` steps, for each grid backend (cpp, torch), MLP
-backend (torch = nn.Sequential under autocast, fused = fields/fused_mlp.py) and precision (fp32,
+backend (torch = nn.Sequential under autocast, fused = fields/fused_mlp.py's oneDNN node, cpp = its
+tiled C++ kernel, fp32 on the CPU only) and precision (fp32,
 and bf16 where the CPU has bf16 units or ``--bf16 always``), the previous default (cpp grid,
 torch MLPs in fp32, foreach and fused Adam) and the plain eager reference (per level, per corner
 ``table[idx]`` with autograd), in one run, interleaved round-robin so that load from other
@@ -20,6 +21,7 @@ The last line is ``train-step throughput: X M points/s (Y x the eager reference)
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -39,6 +41,7 @@ from ppo_nerf.encodings import hash_grid_fast  # noqa: E402
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding  # noqa: E402
 from ppo_nerf.encodings.spherical_harmonics import sh_encode  # noqa: E402
 from ppo_nerf.adam import adam  # noqa: E402
+from ppo_nerf.fields import fused_mlp as fused_mlp_module  # noqa: E402
 from ppo_nerf.fields.fused_mlp import fused_mlp, reference_mlp  # noqa: E402
 from ppo_nerf.fields.precision import cpu_bf16_flags, cpu_has_bf16_units  # noqa: E402
 
@@ -48,7 +51,8 @@ class TinyField(torch.nn.Module):
 
     def __init__(self, cfg: HashGridConfig, mlp: str = "torch", dtype: torch.dtype = torch.float32):
         super().__init__()
-        self.mlp = fused_mlp if mlp == "fused" else reference_mlp
+        kernels = {"fused": functools.partial(fused_mlp, kernel="onednn"), "cpp": functools.partial(fused_mlp, kernel="cpp")}
+        self.mlp = kernels.get(mlp, reference_mlp)
         self.dtype = dtype
         self.grid = HashGridEncoding(cfg)
         self.density_mlp = torch.nn.Sequential(
@@ -259,6 +263,8 @@ def main(argv=None) -> None:
         backends = ["cpp", "torch"] if device.type == "cpu" and hash_grid_fast.load_extension() else ["torch"]
     else:
         backends = [args.backend]
+    cpp_mlp = device.type == "cpu" and fused_mlp_module.EXTENSION.load() is not None
+    print(f"C++ MLP kernel: {'built/loaded' if cpp_mlp else 'unavailable: ' + str(fused_mlp_module.EXTENSION.error)}")
     precisions = ["fp32", "bf16"] if args.bf16 == "always" or (device.type == "cpu" and cpu_has_bf16_units()) else ["fp32"]
     print(f"CPU bf16 units: {', '.join(cpu_bf16_flags()) or 'none'}; precisions timed: {', '.join(precisions)}")
     fast = [Trainee("previous default", HashGridConfig(**{**base.__dict__, "backend": backends[0]}), kind, data, device)
@@ -266,8 +272,9 @@ def main(argv=None) -> None:
     fast += [
         Trainee("", HashGridConfig(**{**base.__dict__, "backend": backend}), "fused", data, device, mlp=mlp,
                 precision=prec)
-        for backend in backends for mlp in ("torch", "fused") for prec in precisions
+        for backend in backends for mlp in ("torch", "fused", "cpp") for prec in precisions
         if (backend, mlp, prec) != (backends[0], "torch", "fp32")  # that one is the baseline above
+        and (mlp != "cpp" or (prec == "fp32" and cpp_mlp))  # the C++ MLP kernel is fp32 on the CPU only
     ]
     ref = None
     if not args.no_reference:

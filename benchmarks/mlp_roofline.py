@@ -7,12 +7,14 @@ must still do their multiply-adds: 2 * N * sum(K * M) flops forward and twice th
 
 - the CPU's fp32 matmul peak: a large square ``mm`` (2048^3, all threads), GFLOP/s, timed in the
   same rounds as the MLPs;
-- each MLP's forward and forward + backward on N points, through the trainer's fused node
-  (``fields/fused_mlp.py``) and through ``nn.Sequential`` autograd, in ms and GFLOP/s;
+- each MLP's forward and forward + backward on N points, through the fused node with oneDNN's
+  linear per layer ("fused"), through the tiled C++ kernel ("cpp", ``fields/csrc/mlp.cpp``, the
+  trainer's fp32 default on the CPU) and through ``nn.Sequential`` autograd, in ms and GFLOP/s;
 - the bound: the time both MLPs would take at the measured peak, and so the largest speed-up
   of the field train step that a perfect MLP kernel could buy (Amdahl), given that step's time
   (``--step-ms``, measured by field_throughput.py in the same sitting; without it the script
-  times one itself, as field_throughput.py does, with the fused MLPs).
+  times one itself, as field_throughput.py does, with the trainer's MLP path: the C++ kernel where
+  it builds, else the oneDNN node).
 
     python benchmarks/mlp_roofline.py --out docs/results/mlp_roofline_amd_avx2.json
 
@@ -34,7 +36,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))  # run from a checkout without install
 
-from ppo_nerf.fields.fused_mlp import fused_mlp  # noqa: E402
+from ppo_nerf.fields.fused_mlp import EXTENSION, fused_mlp  # noqa: E402
 from ppo_nerf.fields.precision import cpu_bf16_flags  # noqa: E402
 from ppo_nerf.mlp import mlp  # noqa: E402
 
@@ -77,7 +79,10 @@ def mlp_cases(n: int):
         net, ws = mlp(*shape), widths(shape)
         x = torch.randn(n, ws[0], requires_grad=True)
         g = torch.randn(n, ws[-1])
-        for path, run in (("fused", lambda net, x: fused_mlp(net, x)), ("nn.Sequential", lambda net, x: net(x))):
+        paths = [("fused", lambda net, x: fused_mlp(net, x, kernel="onednn")), ("nn.Sequential", lambda net, x: net(x))]
+        if EXTENSION.load() is not None:
+            paths.insert(1, ("cpp", lambda net, x: fused_mlp(net, x, kernel="cpp")))
+        for path, run in paths:
             def fwd(net=net, x=x, run=run):
                 with torch.no_grad():
                     run(net, x)
@@ -90,13 +95,13 @@ def mlp_cases(n: int):
             yield name, ws, path, fwd, fwd_bwd
 
 
-def field_step_ms(n: int, reps: int) -> float:
-    """The field train step of field_throughput.py (cpp grid, fused MLPs, fused Adam, fp32)."""
+def field_step_ms(n: int, reps: int, mlp: str) -> float:
+    """The field train step of field_throughput.py (cpp grid, the MLPs by ``mlp``, fused Adam, fp32)."""
     import field_throughput as ft  # noqa: PLC0415  (the benchmark beside this one)
     from ppo_nerf.encodings.hash_grid import HashGridConfig  # noqa: PLC0415
 
     data = (torch.rand(n, 3), torch.nn.functional.normalize(torch.randn(n, 3), dim=-1), torch.rand(n, 3))
-    t = ft.Trainee("cpp+fused", HashGridConfig(backend="cpp"), "fused", data, torch.device("cpu"), mlp="fused")
+    t = ft.Trainee("cpp+" + mlp, HashGridConfig(backend="cpp"), "fused", data, torch.device("cpu"), mlp=mlp)
     return timed(lambda: t.step(record=False), reps)
 
 
@@ -127,9 +132,11 @@ def main(argv=None) -> None:
 
     total_flops = 3 * sum(forward_flops(widths(shape), n) for shape in MLPS.values())
     floor_ms = total_flops / (peak * 1e9) * 1e3
-    fused_ms = sum(r["forward_backward_ms"] for r in rows if r["path"] == "fused")
-    step_ms = args.step_ms if args.step_ms is not None else field_step_ms(n, args.reps)
-    best_step_ms = step_ms - fused_ms + floor_ms
+    # the trainer's own path on this machine: the C++ kernel where it builds, else the oneDNN node
+    default = "cpp" if any(r["path"] == "cpp" for r in rows) else "fused"
+    path_ms = {p: sum(r["forward_backward_ms"] for r in rows if r["path"] == p) for p in {r["path"] for r in rows}}
+    step_ms = args.step_ms if args.step_ms is not None else field_step_ms(n, args.reps, default)
+    best_step_ms = step_ms - path_ms[default] + floor_ms
 
     print(f"CPU: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
           f"bf16 flags: {', '.join(cpu_bf16_flags()) or 'none'}")
@@ -139,9 +146,9 @@ def main(argv=None) -> None:
         print(f"{r['mlp']:8} {r['path']:14} {r['forward_ms']:8.2f} {r['forward_gflops']:9.1f} "
               f"{r['forward_backward_ms']:11.2f} {r['forward_backward_gflops']:7.1f} "
               f"{r['forward_backward_gflops'] / peak:8.0%}")
-    print(f"both MLPs, forward + backward: {total_flops / 1e9:.2f} GFLOP; fused {fused_ms:.1f} ms; "
-          f"at the peak {floor_ms:.1f} ms")
-    print(f"field train step {step_ms:.1f} ms; with the MLPs at the peak {best_step_ms:.1f} ms: "
+    print(f"both MLPs, forward + backward: {total_flops / 1e9:.2f} GFLOP; "
+          + "; ".join(f"{p} {ms:.1f} ms" for p, ms in sorted(path_ms.items())) + f"; at the peak {floor_ms:.1f} ms")
+    print(f"field train step ({default} MLPs) {step_ms:.1f} ms; with the MLPs at the peak {best_step_ms:.1f} ms: "
           f"at most {step_ms / best_step_ms:.2f}x from any MLP kernel")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -149,7 +156,8 @@ def main(argv=None) -> None:
             "command": "python benchmarks/mlp_roofline.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "cpu_bf16_flags": cpu_bf16_flags(), "threads": torch.get_num_threads(), "torch": torch.__version__,
             "points": n, "peak_gflops": peak, "rows": rows, "mlp_gflop_forward_backward": total_flops / 1e9,
-            "fused_mlps_ms": fused_ms, "mlps_at_peak_ms": floor_ms, "field_step_ms": step_ms,
+            "mlps_ms_by_path": path_ms, "field_step_mlp_path": default, "mlps_at_peak_ms": floor_ms,
+            "field_step_ms": step_ms,
             "field_step_ms_timed_here": args.step_ms is None,
             "field_step_at_peak_ms": best_step_ms, "largest_step_speedup": step_ms / best_step_ms,
         }, indent=2) + "\n")

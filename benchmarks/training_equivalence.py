@@ -42,7 +42,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--downscale", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--mlp-backend", default=None, choices=["auto", "fused", "torch"])
+    ap.add_argument("--mlp-backend", default=None, choices=["auto", "cpp", "fused", "torch"])
     ap.add_argument("--output", type=Path, required=True)
     a = ap.parse_args()
     import torch

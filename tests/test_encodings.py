@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from ppo_nerf import native
 from ppo_nerf.encodings import hash_grid_fast
 from ppo_nerf.encodings.frequency import FrequencyEncoding, frequency_encode
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding
@@ -140,13 +141,12 @@ def test_reference_backend_and_clamping():
 
 
 def test_extension_failure_falls_back(monkeypatch, caplog):
-    monkeypatch.setattr(hash_grid_fast, "_EXT_TRIED", False)
-    monkeypatch.setattr(hash_grid_fast, "_EXT", None)
-    monkeypatch.setattr(hash_grid_fast, "_EXT_ERROR", None)
+    fresh = native.Extension("hash_grid", hash_grid_fast.EXTENSION.source)
+    monkeypatch.setattr(hash_grid_fast, "EXTENSION", fresh)
     monkeypatch.setenv("CXX", "definitely-not-a-compiler-xyz")
     with caplog.at_level(logging.WARNING):
         enc = HashGridEncoding(HashGridConfig(**{**MIXED.__dict__, "backend": "cpp"}))
-        assert not hash_grid_fast._EXT_TRIED  # nothing is built before a CPU forward wants it
+        assert not fresh.tried  # nothing is built before a CPU forward wants it
         assert enc(torch.rand(10, 3)).shape == (10, 8)
     assert hash_grid_fast.load_extension() is None
     assert "compiler" in (hash_grid_fast.extension_error() or "")
@@ -233,16 +233,16 @@ def test_cpp_nan_input_is_safe():
 def test_extension_build_is_named_after_its_sources_and_flags(tmp_path):
     src = tmp_path / "a.cpp"
     src.write_text("int f() { return 1; }\n")
-    name = hash_grid_fast.build_name([str(src)], ["-O3"])
+    name = native.build_name("hash_grid", [str(src)], ["-O3"])
     assert name.startswith("ppo_nerf_hash_grid_") and name.isidentifier()
-    assert hash_grid_fast.build_name([str(src)], ["-O3"]) == name  # stable: built once per source
-    assert hash_grid_fast.build_name([str(src)], ["-O2"]) != name  # other flags: another build
+    assert native.build_name("hash_grid", [str(src)], ["-O3"]) == name  # stable: built once per source
+    assert native.build_name("hash_grid", [str(src)], ["-O2"]) != name  # other flags: another build
     other = tmp_path / "checkout2" / src.name
     other.parent.mkdir()
     other.write_bytes(src.read_bytes())
-    assert hash_grid_fast.build_name([str(other)], ["-O3"]) != name  # another checkout: its own build
+    assert native.build_name("hash_grid", [str(other)], ["-O3"]) != name  # another checkout: its own build
     src.write_text("int f() { return 2; }\n")
-    assert hash_grid_fast.build_name([str(src)], ["-O3"]) != name  # another checkout's source: another build
+    assert native.build_name("hash_grid", [str(src)], ["-O3"]) != name  # another checkout's source: another build
 
 
 def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatch):
@@ -256,10 +256,10 @@ def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatc
     monkeypatch.setattr(ext, "_get_build_directory", lambda name, verbose: str(tmp_path))
     lock = tmp_path / "lock"
     lock.touch()
-    hash_grid_fast._clear_stale_lock("x")
+    native.clear_stale_lock("x")
     assert lock.exists()
-    old = time.time() - hash_grid_fast.STALE_LOCK_SECONDS - 5
+    old = time.time() - native.STALE_LOCK_SECONDS - 5
     os.utime(lock, (old, old))
-    hash_grid_fast._clear_stale_lock("x")
+    native.clear_stale_lock("x")
     assert not lock.exists()
-    hash_grid_fast._clear_stale_lock("x")  # no lock: nothing to do
+    native.clear_stale_lock("x")  # no lock: nothing to do

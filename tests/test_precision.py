@@ -82,7 +82,7 @@ def test_unresolved_auto_field_runs_fp32():
     assert precision.compute_dtype("bf16") == torch.bfloat16
 
 
-@pytest.mark.parametrize("backend", ["fused", "torch"])
+@pytest.mark.parametrize("backend", ["cpp", "fused", "torch"])
 def test_bf16_field_is_close_to_fp32_and_its_gradients_are_fp32(backend):
     torch.manual_seed(0)
     grid = HashGridConfig(log2_hashmap_size=12, max_resolution=64, init_scale=0.5)

@@ -157,6 +157,10 @@ def _add_train(sub) -> None:
     s.add_argument("--precision", choices=("auto", "fp32", "bf16"), default=None,
                    help="the field's MLPs: auto (default: bf16 on a CPU with AMX-BF16 or AVX512-BF16, else fp32; "
                         "saved resolved in config.json), fp32 or bf16; a resumed run keeps its own")
+    s.add_argument("--mlp-backend", choices=("auto", "cpp", "fused", "torch"), default=None,
+                   help="the field's MLP kernels: auto (default: on a CPU the tiled C++ kernel for fp32 where it "
+                        "builds, else fused), cpp, fused (oneDNN per layer) or torch (nn.Sequential); the same "
+                        "maths, so a resume may change it")
     s.add_argument("--appearance-dim", type=_nonnegative_int, default=None, metavar="N",
                    help="a learned N-wide appearance code per training image in the colour MLP, for photos whose "
                         "exposure or white balance differ (default 0: none); held-out views use the mean code")

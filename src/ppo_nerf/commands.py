@@ -70,6 +70,7 @@ CONFIG_FLAGS = (
     ConfigFlag("keep_every", "train.keep_every", "set"),
     ConfigFlag("checkpoint_seconds", "train.checkpoint_seconds", "set"),
     ConfigFlag("render_chunk", "train.render_chunk", "set"),
+    ConfigFlag("mlp_backend", "model.ngp.mlp_backend", "set"),  # the same maths: a resume may change it
 )
 """Every ``train`` flag that is a config field. The budget (``--max-steps``, ``--max-time``) and
 ``--precision`` (whose "auto" resolves per machine) are set by their own code below."""

@@ -16,120 +16,35 @@ Both give the reference's values up to float rounding (see ``hash_grid_reference
 The gradient w.r.t. ``x`` is supported on both backends (computed with torch ops in the
 backward, only when ``x`` requires grad).
 
-``load_extension()`` builds the extension once per source: the build is named after a hash of
-the C++ source, the flags and the torch version (``build_name``), so checkouts with different
-sources each keep their own build in the torch extensions dir instead of rebuilding each
-other's. If no compiler/ninja exists or the build fails it logs a warning and returns None,
-and callers fall back to the torch backend. Importing this module never builds anything.
+``load_extension()`` builds the extension once per source (``ppo_nerf.native``: the build is named
+after a hash of the source, the flags and the torch version). If no compiler/ninja exists or the
+build fails it logs a warning and returns None, and callers fall back to the torch backend.
+Importing this module never builds anything.
 """
 
 from __future__ import annotations
 
-import hashlib
-import logging
 import os
-import shutil
-import threading
-import time
 from typing import Any
 
 import torch
 
+from ppo_nerf import native
+
 from .hash_grid_reference import PRIMES, GridLayout
 
-logger = logging.getLogger(__name__)
-
-_EXT: Any = None
-_EXT_TRIED = False
-_EXT_ERROR: str | None = None
-_EXT_LOCK = threading.Lock()
-
-
-def build_name(sources: list[str], flags: list[str]) -> str:
-    """The extension's module name: a hash of its sources, flags and torch version.
-
-    torch caches a build by name only; one fixed name made two checkouts with different sources
-    overwrite (and rebuild) each other's copy, and could even load a stale one; the sources' paths
-    are hashed as well (see below)."""
-    h = hashlib.sha256()
-    for path in sources:
-        # the path too: torch's ninja file names the sources by path, so two checkouts with the
-        # same sources under one name rebuilt each other's copy (30-90 s) whenever they alternated
-        h.update(os.path.abspath(path).encode() + b"\0")
-        with open(path, "rb") as f:
-            h.update(f.read())
-    h.update("\0".join(flags + [torch.__version__]).encode())
-    return f"ppo_nerf_hash_grid_{h.hexdigest()[:16]}"
+EXTENSION = native.Extension("hash_grid", os.path.join(os.path.dirname(__file__), "csrc", "hash_grid.cpp"))
+"""The C++ kernels, built by the first CPU forward that wants them (``HashGridEncoding.backend_for``)."""
 
 
 def load_extension(verbose: bool = False) -> Any:
     """The compiled C++ extension, or None where it cannot be built (reason: ``extension_error()``)."""
-    global _EXT, _EXT_TRIED, _EXT_ERROR
-    with _EXT_LOCK:
-        if _EXT_TRIED:
-            return _EXT
-        _EXT_TRIED = True
-        if os.environ.get("PPO_NERF_NO_CPP", "") not in ("", "0"):
-            _EXT_ERROR = "disabled by PPO_NERF_NO_CPP"
-            return None
-        compiler = os.environ.get("CXX", "c++")
-        if shutil.which(compiler) is None:
-            _EXT_ERROR = f"no C++ compiler ({compiler!r} not on PATH)"
-            logger.warning("hash grid: %s; using the torch fast path", _EXT_ERROR)
-            return None
-        try:
-            from torch.utils.cpp_extension import load, verify_ninja_availability
-
-            verify_ninja_availability()
-            source = os.path.join(os.path.dirname(__file__), "csrc", "hash_grid.cpp")
-            flags = ["-O3", "-std=c++17"]
-            if torch.backends.openmp.is_available():
-                flags.append("-fopenmp")
-            ldflags = ["-fopenmp"] if "-fopenmp" in flags else []
-            name = build_name([source], flags + ldflags)
-            _clear_stale_lock(name)
-            _EXT = load(
-                name=name,
-                sources=[source],
-                extra_cflags=flags,
-                extra_ldflags=ldflags,
-                verbose=verbose,
-            )
-        except Exception as exc:  # a build failure must never break training
-            _EXT = None
-            _EXT_ERROR = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
-            logger.warning("hash grid: C++ extension unavailable (%s); using the torch fast path", _EXT_ERROR)
-        return _EXT
-
-
-STALE_LOCK_SECONDS = 300.0
-"""A build lock older than this is taken for one left by a killed process (a build takes 30-90 s)."""
-
-
-def _clear_stale_lock(name: str) -> None:
-    """Remove the build folder's ``lock`` where it is older than ``STALE_LOCK_SECONDS``.
-
-    torch takes that lock on every load of the extension, a cached build included, and waits for
-    as long as the file exists: a process killed (SIGKILL, a timeout) while it held the lock left
-    every later process waiting forever."""
-    try:
-        from torch.utils.cpp_extension import _get_build_directory
-
-        lock = os.path.join(_get_build_directory(name, verbose=False), "lock")
-        age = time.time() - os.path.getmtime(lock)
-    except Exception:  # no lock (the usual case), or a torch without this helper
-        return
-    if age > STALE_LOCK_SECONDS:
-        logger.warning("hash grid: removing a stale build lock %s (%.0f s old)", lock, age)
-        try:
-            os.remove(lock)
-        except OSError:
-            pass
+    return EXTENSION.load(verbose)
 
 
 def extension_error() -> str | None:
     """Why the C++ extension is unavailable (None if it loaded or was never tried)."""
-    return _EXT_ERROR
+    return EXTENSION.error
 
 
 class LayoutTensors:
@@ -246,7 +161,7 @@ class HashGridFunction(torch.autograd.Function):
         ctx.lt, ctx.backend = lt, backend
         ctx.n_rows = table.shape[0]
         if backend == "cpp":
-            out = _EXT.forward(x, table.contiguous(), lt.meta)
+            out = EXTENSION.module.forward(x, table.contiguous(), lt.meta)
             idx = w = None
         else:
             corner, frac = _corner_frac(x, lt)
@@ -266,7 +181,7 @@ class HashGridFunction(torch.autograd.Function):
         grad_x = grad_table = None
         if ctx.needs_input_grad[1]:
             if ctx.backend == "cpp":
-                grad_table = _EXT.backward(x, grad_out, lt.meta, ctx.n_rows, F)
+                grad_table = EXTENSION.module.backward(x, grad_out, lt.meta, ctx.n_rows, F)
             else:
                 rows = w[..., None] * grad_out.view(n, L, 1, F)  # (N, L, 8, F)
                 grad_table = torch.zeros(ctx.n_rows, F, dtype=grad_out.dtype, device=grad_out.device)
@@ -283,6 +198,6 @@ class HashGridFunction(torch.autograd.Function):
 
 def fast_encode(x: torch.Tensor, table: torch.Tensor, lt: LayoutTensors, backend: str = "torch") -> torch.Tensor:
     """Encode ``x`` (N, 3) with ``table`` (rows, F) through the fast autograd Function."""
-    if backend == "cpp" and (_EXT is None or x.device.type != "cpu" or table.device.type != "cpu"):
+    if backend == "cpp" and (EXTENSION.module is None or x.device.type != "cpu" or table.device.type != "cpu"):
         backend = "torch"
     return HashGridFunction.apply(x, table, lt, backend)

@@ -142,8 +142,11 @@ class Trainer:
                                    chunk=render_chunk(cfg, device)) if world.is_main else None
         self.log = RunLog(run_dir) if world.is_main else NullLog()
         self.saver = Checkpointer(cfg.train, self.progress, self.log)
+        # which MLP kernel runs (the C++ one builds here on a first CPU run), for the log and the summary
+        self.mlp_kernel = model.field.mlp_kernel(device) if cfg.model.field_type == "ngp" else "torch"
         if cfg.model.field_type == "ngp":  # in the log, not on stderr: a user's error stays one line there
-            self.log.line({"step": self.progress.step, "precision": describe(cfg.model.ngp.precision, device)})
+            self.log.line({"step": self.progress.step, "precision": describe(cfg.model.ngp.precision, device),
+                           "mlp_kernel": self.mlp_kernel})
         self.huge_pages = huge_pages_state()  # fixed for the process: torch read it at its first allocation
         self.log.line({"step": self.progress.step, "huge_pages": self.huge_pages})
         if model.grid is not None and model.grid.cfg.cull_unseen:  # again on resume: the mask is not saved
@@ -291,6 +294,7 @@ class Trainer:
         summary = {"steps": p.step, "train_seconds": p.elapsed, "rays_per_second": p.rays_seen / max(p.elapsed, 1e-9),
                    "steps_per_second": p.step / max(p.elapsed, 1e-9),
                    "precision": self.cfg.model.ngp.precision if self.cfg.model.field_type == "ngp" else "fp32",
+                   "mlp_kernel": self.mlp_kernel,
                    "final_val_psnr": val.get("psnr"), "final_val_samples_per_ray": val.get("samples_per_ray"),
                    "device": str(self.device), "stopped_by": stopped_by, "skipped_steps": p.skipped_steps,
                    "checkpoint": str(self.last_saved) if self.last_saved else None,

@@ -13,13 +13,33 @@ backward adds a ReLU mask pass and a bias-gradient sum. At widths of 64 the matm
 
 The master weights stay fp32 (their gradients are returned fp32); only the compute is bf16.
 Where oneDNN is missing or on another device, ``addmm`` + in-place ReLU does the same maths.
-The plain reference is the ``nn.Sequential`` itself (``mlp.mlp``); tests hold the two equal.
+
+In fp32 on the CPU a C++ kernel of our own (``csrc/mlp.cpp``, kernel "cpp") goes further: each
+thread takes a tile of 96 points through every layer, forward and backward, while the tile sits in
+cache, so the (N, 64) passes between layers never reach memory (1.6-1.7x the oneDNN node for both
+field MLPs' forward + backward on 2^16 points: docs/hash_grid.md). Kernel "auto" takes it where it
+builds, for fp32 on the CPU, and the oneDNN node everywhere else.
+
+The plain reference is the ``nn.Sequential`` itself (``mlp.mlp``); tests hold all three equal.
 """
 
 from __future__ import annotations
 
+import os
+from typing import Literal
+
 import torch
 from torch import nn
+
+from ppo_nerf import native
+
+Kernel = Literal["auto", "onednn", "cpp"]
+"""``fused_mlp``'s kernels: oneDNN's linear per layer in one autograd node, the tiled C++ kernel
+(fp32 on the CPU only), or "auto": cpp where it can run, else onednn."""
+
+EXTENSION = native.Extension("mlp", os.path.join(os.path.dirname(__file__), "csrc", "mlp.cpp"), ("-march=native",))
+"""The tiled C++ kernel, built by the first fp32 CPU call that wants it (-march=native: the build
+is this CPU's own, AVX2 + FMA here, and named after its flags too)."""
 
 
 def _onednn(x: torch.Tensor) -> bool:
@@ -75,6 +95,39 @@ class FusedMLPFunction(torch.autograd.Function):
         return (grad_x, None, *grads)
 
 
+class CppMLPFunction(torch.autograd.Function):
+    """y = MLP(x) in fp32 by the tiled C++ kernel; weights ``params = (W0, b0, W1, b1, ...)``."""
+
+    @staticmethod
+    def forward(ctx, x, *params):  # type: ignore[override]
+        ws, bs = list(params[0::2]), list(params[1::2])
+        y, *acts = EXTENSION.module.mlp_forward(x.contiguous(), ws, bs, True)
+        ctx.save_for_backward(x, *acts, *params)
+        ctx.n_acts = len(acts)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        x, *rest = ctx.saved_tensors
+        acts, params = rest[: ctx.n_acts], rest[ctx.n_acts:]
+        need_x = ctx.needs_input_grad[0]
+        grad_x, *grads = EXTENSION.module.mlp_backward(grad.float(), x.contiguous(), acts, list(params[0::2]),
+                                                       list(params[1::2]), need_x)
+        return (grad_x if need_x else None, *grads)
+
+
+def cpp_runs(linears: list[nn.Linear], device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether the C++ kernel can compute this MLP on ``device`` in ``dtype``: fp32 on the CPU, hidden
+    widths that are multiples of 8, and an extension that builds (the first such call builds it)."""
+    if dtype != torch.float32 or device.type != "cpu":
+        return False
+    if any(lin.weight.dtype != torch.float32 or lin.weight.device.type != "cpu" for lin in linears):
+        return False
+    if any(lin.out_features % 8 for lin in linears[:-1]):
+        return False
+    return EXTENSION.load() is not None
+
+
 def linear_layers(net: nn.Sequential) -> list[nn.Linear]:
     """The Linear layers of an ``mlp.mlp`` network (Linear, ReLU, ..., Linear), checked."""
     layers = list(net)
@@ -84,9 +137,17 @@ def linear_layers(net: nn.Sequential) -> list[nn.Linear]:
     return linears  # type: ignore[return-value]
 
 
-def fused_mlp(net: nn.Sequential, x: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """``net(x)`` through the fused node, computed and returned in ``dtype``."""
-    params = [t for lin in linear_layers(net) for t in (lin.weight, lin.bias)]
+def fused_mlp(net: nn.Sequential, x: torch.Tensor, dtype: torch.dtype = torch.float32,
+              kernel: Kernel = "auto") -> torch.Tensor:
+    """``net(x)`` through one autograd node, computed and returned in ``dtype``: the C++ kernel where
+    ``kernel`` allows it and it can run (``cpp_runs``), else the oneDNN node. "cpp" where it cannot
+    run takes the oneDNN node too: the same maths."""
+    linears = linear_layers(net)
+    params = [t for lin in linears for t in (lin.weight, lin.bias)]
+    if kernel != "onednn" and x.dtype == torch.float32 and x.dim() == 2 and cpp_runs(linears, x.device, dtype):
+        if not torch.is_grad_enabled():  # rendering: no activations to save for a backward
+            return EXTENSION.module.mlp_forward(x.contiguous(), params[0::2], params[1::2], False)[0]
+        return CppMLPFunction.apply(x, *params)
     return FusedMLPFunction.apply(x, dtype, *params)
 
 

@@ -13,13 +13,13 @@ from ppo_nerf.choices import Choices
 from ppo_nerf.encodings.hash_grid import HashGridConfig, HashGridEncoding
 from ppo_nerf.encodings.spherical_harmonics import sh_encode
 from ppo_nerf.fields.activations import trunc_exp
-from ppo_nerf.fields.fused_mlp import fused_mlp, reference_mlp
+from ppo_nerf.fields.fused_mlp import cpp_runs, fused_mlp, linear_layers, reference_mlp
 from ppo_nerf.fields.precision import Precision, compute_dtype
 from ppo_nerf.mlp import mlp
 from ppo_nerf.space import SceneSpace
 
 
-MlpBackend = Literal["auto", "fused", "torch"]
+MlpBackend = Literal["auto", "cpp", "fused", "torch"]
 """``NGPFieldConfig.mlp_backend``'s choices."""
 
 ColorBasis = Literal["rgb", "opponent"]
@@ -45,8 +45,10 @@ class NGPFieldConfig(Choices):
     "auto", which training resolves once to bf16 on a CPU with bf16 units, else fp32, and saves
     (fields/precision.py). A field built from an unresolved "auto" runs fp32."""
     mlp_backend: MlpBackend = "auto"
-    """"fused" (one autograd node per MLP, fields/fused_mlp.py), "torch" (nn.Sequential under
-    autocast, the reference) or "auto": fused on the CPU, torch elsewhere."""
+    """"cpp" (the tiled C++ kernel, fp32 on the CPU: fields/csrc/mlp.cpp), "fused" (oneDNN's
+    linear per layer in one autograd node, fields/fused_mlp.py), "torch" (nn.Sequential under
+    autocast, the reference) or "auto": on the CPU cpp for fp32 where it builds and fused otherwise
+    (bf16, or no compiler), torch elsewhere. All give the same values up to float rounding."""
     appearance_dim: int = 0
     """Width of the per-training-image appearance code fed to the colour MLP (NeRF-W); 0: none."""
     appearance_images: int = 0
@@ -97,8 +99,21 @@ class NGPField(nn.Module):
 
     def _mlp(self, net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         """net(x) in the field's precision (the result in that dtype)."""
-        fused = self.cfg.mlp_backend == "fused" or (self.cfg.mlp_backend == "auto" and x.device.type == "cpu")
-        return (fused_mlp if fused else reference_mlp)(net, x, self.dtype)
+        backend = self.cfg.mlp_backend
+        if backend == "torch" or (backend == "auto" and x.device.type != "cpu"):
+            return reference_mlp(net, x, self.dtype)
+        return fused_mlp(net, x, self.dtype, kernel="onednn" if backend == "fused" else "auto")
+
+    def mlp_kernel(self, device: torch.device) -> str:
+        """What ``_mlp`` runs on ``device``: "cpp" (the tiled C++ kernel), "fused" (the oneDNN node,
+        or addmm off the CPU) or "torch" (nn.Sequential); for the log and the run's summary."""
+        backend = self.cfg.mlp_backend
+        if backend == "torch" or (backend == "auto" and device.type != "cpu"):
+            return "torch"
+        nets = (self.density_mlp, self.color_mlp)
+        if backend != "fused" and all(cpp_runs(linear_layers(n), device, self.dtype) for n in nets):
+            return "cpp"
+        return "fused"
 
     def grid_parameters(self):
         return list(self.encoding.parameters())
