@@ -30,7 +30,7 @@ def _run(fn, net, x, dtype):
 def _close(a, b):
     """fp32 equality up to summation order: the weight gradients sum over every point, and each
     kernel sums in its own order (the C++ one by tiles of 96, then over threads)."""
-    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * max(1.0, float(b.abs().max()) if b.numel() else 0.0))
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * max(1.0, float(b.detach().abs().max()) if b.numel() else 0.0))
 
 
 def _rel(a, b):

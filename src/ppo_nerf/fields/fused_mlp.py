@@ -101,7 +101,7 @@ class CppMLPFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, *params):  # type: ignore[override]
         ws, bs = list(params[0::2]), list(params[1::2])
-        y, *acts = EXTENSION.module.mlp_forward(x.contiguous(), ws, bs, True)
+        y, *acts = EXTENSION.module.mlp_forward(x, ws, bs, True)  # the kernel makes x contiguous where it is not
         ctx.save_for_backward(x, *acts, *params)
         ctx.n_acts = len(acts)
         return y
@@ -111,17 +111,19 @@ class CppMLPFunction(torch.autograd.Function):
         x, *rest = ctx.saved_tensors
         acts, params = rest[: ctx.n_acts], rest[ctx.n_acts:]
         need_x = ctx.needs_input_grad[0]
-        grad_x, *grads = EXTENSION.module.mlp_backward(grad.float(), x.contiguous(), acts, list(params[0::2]),
-                                                       list(params[1::2]), need_x)
+        grad = grad if grad.dtype == torch.float32 else grad.float()
+        grad_x, *grads = EXTENSION.module.mlp_backward(grad, x, acts, list(params[0::2]), list(params[1::2]), need_x)
         return (grad_x if need_x else None, *grads)
 
 
 def cpp_runs(linears: list[nn.Linear], device: torch.device, dtype: torch.dtype) -> bool:
-    """Whether the C++ kernel can compute this MLP on ``device`` in ``dtype``: fp32 on the CPU, hidden
-    widths that are multiples of 8, and an extension that builds (the first such call builds it)."""
+    """Whether the C++ kernel can compute this MLP on ``device`` in ``dtype``: fp32 contiguous weights on
+    the CPU, hidden widths that are multiples of 8, and an extension that builds (the first such call
+    builds it)."""
     if dtype != torch.float32 or device.type != "cpu":
         return False
-    if any(lin.weight.dtype != torch.float32 or lin.weight.device.type != "cpu" for lin in linears):
+    if any(lin.weight.dtype != torch.float32 or lin.weight.device.type != "cpu" or not lin.weight.is_contiguous()
+           for lin in linears):
         return False
     if any(lin.out_features % 8 for lin in linears[:-1]):
         return False
@@ -146,7 +148,7 @@ def fused_mlp(net: nn.Sequential, x: torch.Tensor, dtype: torch.dtype = torch.fl
     params = [t for lin in linears for t in (lin.weight, lin.bias)]
     if kernel != "onednn" and x.dtype == torch.float32 and x.dim() == 2 and cpp_runs(linears, x.device, dtype):
         if not torch.is_grad_enabled():  # rendering: no activations to save for a backward
-            return EXTENSION.module.mlp_forward(x.contiguous(), params[0::2], params[1::2], False)[0]
+            return EXTENSION.module.mlp_forward(x, params[0::2], params[1::2], False)[0]
         return CppMLPFunction.apply(x, *params)
     return FusedMLPFunction.apply(x, dtype, *params)
 

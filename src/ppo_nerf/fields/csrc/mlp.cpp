@@ -100,33 +100,42 @@ inline int64_t pad8(int64_t n) { return (n + 7) / 8 * 8; }
 // gradient it writes in the backward. Hidden widths must be multiples of 8 already.
 struct Layers {
   std::vector<int64_t> in, in_pad, out, out_pad;  // K, M and each rounded up to 8, per layer
-  std::vector<torch::Tensor> wt;                  // W^T zero-padded to (K_pad, M_pad): the forward's B
-  std::vector<torch::Tensor> bias;                // b zero-padded to (M_pad,)
-  std::vector<torch::Tensor> w;                   // W zero-padded to (M, K_pad): the input gradient's B
+  std::vector<std::vector<float>> wt;             // W^T zero-padded to (K_pad, M_pad): the forward's B
+  std::vector<std::vector<float>> bias;           // b zero-padded to (M_pad,)
+  std::vector<std::vector<float>> w;              // W zero-padded to (M, K_pad): the input gradient's B
 };
 
+// Packed in plain loops, not tensor ops: these are a few KB, and each aten op would cost a
+// dispatch per layer and call (the PPO agent calls its networks every minibatch).
 Layers layers_of(const std::vector<torch::Tensor>& weights, const std::vector<torch::Tensor>& biases) {
   TORCH_CHECK(!weights.empty() && weights.size() == biases.size(), "mlp: one bias per weight");
   Layers L;
   for (size_t i = 0; i < weights.size(); ++i) {
     const auto& W = weights[i];
-    TORCH_CHECK(W.dim() == 2 && W.scalar_type() == torch::kFloat32 && W.device().is_cpu(), "mlp: fp32 CPU weights");
+    const auto& B = biases[i];
+    TORCH_CHECK(W.dim() == 2 && W.scalar_type() == torch::kFloat32 && W.device().is_cpu() && W.is_contiguous(),
+                "mlp: contiguous fp32 CPU weights");
     const int64_t M = W.size(0), K = W.size(1), Mp = pad8(M), Kp = pad8(K);
+    TORCH_CHECK(B.numel() == M && B.scalar_type() == torch::kFloat32 && B.is_contiguous(), "mlp: bias shape");
     TORCH_CHECK(i == 0 || K == L.out[i - 1], "mlp: layer widths do not chain");
     TORCH_CHECK(i == 0 || K % 8 == 0, "mlp: hidden widths must be multiples of 8");
-    auto wt = torch::zeros({Kp, Mp}, W.options());
-    wt.narrow(0, 0, K).narrow(1, 0, M).copy_(W.t());
-    auto b = torch::zeros({Mp}, W.options());
-    b.narrow(0, 0, M).copy_(biases[i].reshape({M}));
-    auto w = torch::zeros({M, Kp}, W.options());
-    w.narrow(1, 0, K).copy_(W);
+    const float* pw = W.data_ptr<float>();
+    const float* pb = B.data_ptr<float>();
+    std::vector<float> wt(Kp * Mp, 0.f), b(Mp, 0.f), w(M * Kp, 0.f);
+    for (int64_t m = 0; m < M; ++m) {
+      b[m] = pb[m];
+      for (int64_t k = 0; k < K; ++k) {
+        wt[k * Mp + m] = pw[m * K + k];
+        w[m * Kp + k] = pw[m * K + k];
+      }
+    }
     L.in.push_back(K);
     L.in_pad.push_back(Kp);
     L.out.push_back(M);
     L.out_pad.push_back(Mp);
-    L.wt.push_back(wt);
-    L.bias.push_back(b);
-    L.w.push_back(w);
+    L.wt.push_back(std::move(wt));
+    L.bias.push_back(std::move(b));
+    L.w.push_back(std::move(w));
   }
   return L;
 }
@@ -169,8 +178,8 @@ std::vector<torch::Tensor> mlp_forward(const torch::Tensor& x_in, const std::vec
       load_tile(x.data_ptr<float>(), r0, n, L.in[0], L.in_pad[0], a.data());
       for (size_t i = 0; i < n_layers; ++i) {
         const bool last = i + 1 == n_layers;
-        gemm(n, L.out_pad[i], L.in[i], a.data(), L.in_pad[i], 1, L.wt[i].data_ptr<float>(), L.out_pad[i], b.data(),
-             L.out_pad[i], L.bias[i].data_ptr<float>(), false, !last);
+        gemm(n, L.out_pad[i], L.in[i], a.data(), L.in_pad[i], 1, L.wt[i].data(), L.out_pad[i], b.data(),
+             L.out_pad[i], L.bias[i].data(), false, !last);
         const int64_t M = L.out[i], Mp = L.out_pad[i];
         if (!last && !save) {
           std::swap(a, b);
@@ -234,7 +243,7 @@ std::vector<torch::Tensor> mlp_backward(const torch::Tensor& grad_in, const torc
           for (int64_t m = 0; m < M; ++m) db[m] += g[r * ldg + m];
         if (ii == 0 && !need_grad_x) break;
         // G_in (n, K_pad) = G (n, M) W (M, K_pad)
-        gemm(n, Kp, M, g.data(), ldg, 1, L.w[ii].data_ptr<float>(), Kp, g_next.data(), Kp, nullptr, false, false);
+        gemm(n, Kp, M, g.data(), ldg, 1, L.w[ii].data(), Kp, g_next.data(), Kp, nullptr, false, false);
         if (ii == 0) {
           float* dst = grad_x.data_ptr<float>() + r0 * K;
           for (int64_t r = 0; r < n; ++r) std::memcpy(dst + r * K, g_next.data() + r * Kp, sizeof(float) * K);
@@ -250,10 +259,12 @@ std::vector<torch::Tensor> mlp_backward(const torch::Tensor& grad_in, const torc
 
   std::vector<torch::Tensor> out{grad_x};
   for (size_t i = 0; i < n_layers; ++i) {
-    auto dW = torch::zeros({L.out[i], L.in[i]}, x.options());
-    auto db = torch::zeros({L.out[i]}, x.options());
+    auto dW = torch::empty({L.out[i], L.in[i]}, x.options());
+    auto db = torch::empty({L.out[i]}, x.options());
     float* pw = dW.data_ptr<float>();
     float* pb = db.data_ptr<float>();
+    std::fill(pw, pw + L.out[i] * L.in[i], 0.f);
+    std::fill(pb, pb + L.out[i], 0.f);
     for (int64_t th = 0; th < n_threads; ++th) {
       const float* src = acc.data() + th * per_thread;
       for (int64_t m = 0; m < L.out[i]; ++m)
