@@ -245,6 +245,18 @@ def test_extension_build_is_named_after_its_sources_and_flags(tmp_path):
     assert native.build_name("hash_grid", [str(src)], ["-O3"]) != name  # another checkout's source: another build
 
 
+
+def test_a_build_for_this_cpu_is_named_after_the_cpu_too(tmp_path, monkeypatch):
+    """-march=native makes a binary for this CPU alone: a home shared with another machine must not load it."""
+    src = tmp_path / "a.cpp"
+    src.write_text("int f() { return 1; }\n")
+    native_name = native.build_name("mlp", [str(src)], ["-march=native"])
+    assert native_name != native.build_name("mlp", [str(src)], [])
+    monkeypatch.setattr(native, "cpu_signature", lambda: "another CPU")
+    assert native.build_name("mlp", [str(src)], ["-march=native"]) != native_name
+    assert native.build_name("mlp", [str(src)], ["-O3"]) == native.build_name("mlp", [str(src)], ["-O3"])
+
+
 def test_a_stale_build_lock_is_removed_and_a_fresh_one_kept(tmp_path, monkeypatch):
     """torch waits on the build folder's lock for as long as it exists: one left by a killed process
     would hang every later load, so a lock older than any build is removed (a young one is a build)."""
