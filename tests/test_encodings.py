@@ -133,6 +133,34 @@ def test_cpp_matches_torch_float32():
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-5, atol=1e-5)
 
 
+F1 = HashGridConfig(n_levels=5, n_features_per_level=1, log2_hashmap_size=10, base_resolution=3, max_resolution=40)
+F8 = HashGridConfig(n_levels=3, n_features_per_level=8, log2_hashmap_size=9, base_resolution=5, max_resolution=30)
+
+
+@pytest.mark.skipif(not _cpp_available(), reason=f"C++ extension unavailable: {hash_grid_fast.extension_error()}")
+@pytest.mark.parametrize("cfg", [MIXED, ALL_DENSE, ALL_HASHED_F4, F1, F8], ids=["F2", "dense", "F4", "F1", "F8"])
+@pytest.mark.parametrize("n", [0, 1, 7, 8, 9, 61])
+def test_cpp_float32_lanes_match_torch(cfg, n):
+    """The C++ float32 path (8 points a vector lane, rows in 32 bits) against the torch backend, on
+    every partial block (n % 8), on exact vertices, the faces at 0 and 1, outside [0, 1] and NaN."""
+    lay = compute_layout(cfg)
+    lt = hash_grid_fast.LayoutTensors(lay, torch.device("cpu"))
+    pts = _points(cfg).float()
+    pts = torch.cat([pts, torch.tensor([[float("nan"), 0.3, 0.7], [1.5, -0.2, 0.5]])])
+    gen = torch.Generator().manual_seed(n)
+    x = pts[torch.randperm(len(pts), generator=gen)[:n]]
+    grad_out = torch.randn(n, lay.n_levels * lay.n_features, generator=gen)
+    outs, grads = [], []
+    for backend in ("torch", "cpp"):
+        t = _table(cfg).float().requires_grad_()
+        out = hash_grid_fast.fast_encode(torch.nan_to_num(x, nan=0.0) if backend == "torch" else x, t, lt, backend)
+        out.backward(grad_out)
+        outs.append(out)
+        grads.append(t.grad)
+    torch.testing.assert_close(outs[1], outs[0], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-5, atol=1e-5)
+
+
 def test_reference_backend_and_clamping():
     enc = HashGridEncoding(HashGridConfig(**{**MIXED.__dict__, "backend": "reference"}))
     x = torch.tensor([[1.5, -0.2, 0.5], [1.0, 0.0, 0.5]])

@@ -82,6 +82,35 @@ def test_a_non_finite_gradient_is_skipped(tiny_scene, tmp_path, small_config, mo
     assert all(bool(torch.isfinite(v).all()) for v in state["model"].values() if v.is_floating_point())
 
 
+def test_the_gradient_guard_reads_the_largest_magnitude_and_every_non_finite_value():
+    """_gradient_max_abs (aminmax per tensor) equals max |g| over all gradients, and is not finite
+    where one element anywhere is NaN, inf or -inf: the first, middle and last of a vectorised
+    reduction, a tail element, a one-element tensor. A parameter without a gradient is left out."""
+    from ppo_nerf.engine.trainer import _gradient_max_abs
+
+    gen = torch.Generator().manual_seed(0)
+    params = [torch.nn.Parameter(torch.zeros(s)) for s in [(1,), (37,), (6000, 2), (64, 31), (3,)]]
+    params[4].grad = None
+    for q in params[:4]:
+        q.grad = torch.randn(q.shape, generator=gen)
+    opt = torch.optim.Adam(params)
+    expected = max(q.grad.abs().max().item() for q in params[:4])
+    assert _gradient_max_abs(opt).dtype == torch.float64
+    assert _gradient_max_abs(opt).item() == pytest.approx(expected)
+    params[1].grad[5] = -1e30  # a large negative one is the largest magnitude
+    assert _gradient_max_abs(opt).item() == pytest.approx(1e30)
+    params[1].grad[5] = 0.0
+    for q in params[:4]:
+        flat = q.grad.view(-1)
+        for pos in sorted({0, flat.numel() // 2, flat.numel() - 1}):
+            for bad in (math.nan, math.inf, -math.inf):
+                kept = flat[pos].item()
+                flat[pos] = bad
+                assert not math.isfinite(_gradient_max_abs(opt).item()), (tuple(q.shape), pos, bad)
+                flat[pos] = kept
+    assert math.isfinite(_gradient_max_abs(opt).item())
+
+
 def test_never_a_checkpoint_with_non_finite_values(tmp_path):
     with pytest.raises(TrainingError, match="non-finite values in w"):
         save_checkpoint(tmp_path, {"model": {"w": torch.tensor([1.0, math.nan])}}, 1)

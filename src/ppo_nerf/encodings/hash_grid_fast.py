@@ -11,6 +11,7 @@ does the whole encoding as one op:
   index + weight + gather + interpolate in the forward and recomputes the corners in the
   backward to scatter-add straight into the gradient; threads own whole levels, so the
   scatter needs no atomics and is deterministic. Nothing (N, L, 8)-sized is materialised.
+  In float32 it computes the corners of 8 points at once (vector lanes; built with -march=native).
 
 Both give the reference's values up to float rounding (see ``hash_grid_reference``).
 The gradient w.r.t. ``x`` is supported on both backends (computed with torch ops in the
@@ -33,7 +34,8 @@ from ppo_nerf import native
 
 from .hash_grid_reference import PRIMES, GridLayout
 
-EXTENSION = native.Extension("hash_grid", os.path.join(os.path.dirname(__file__), "csrc", "hash_grid.cpp"))
+EXTENSION = native.Extension("hash_grid", os.path.join(os.path.dirname(__file__), "csrc", "hash_grid.cpp"),
+                             ("-march=native",))
 """The C++ kernels, built by the first CPU forward that wants them (``HashGridEncoding.backend_for``)."""
 
 

@@ -323,11 +323,16 @@ class Trainer:
 
 def _gradient_max_abs(optimizer: torch.optim.Optimizer) -> torch.Tensor:
     """The largest gradient magnitude, () float64 (inf or nan where any gradient is not finite): one
-    max-abs reduction per tensor, a single read of the gradients (Adam's step reads them three times)."""
-    grads = [q.grad for g in optimizer.param_groups for q in g["params"] if q.grad is not None]
+    min-and-max reduction per tensor, a single read of the gradients (Adam's step reads them three times).
+
+    ``aminmax``, not the inf-norm: on the CPU ``_foreach_norm(grads, inf)`` takes 19 ms over the hash
+    table's 12 M gradients where ``aminmax`` takes 1.3 (docs/benchmarks.md, "The gradient guard");
+    both return NaN where any element is NaN."""
+    grads = [q.grad for g in optimizer.param_groups for q in g["params"] if q.grad is not None and q.grad.numel()]
     if not grads:
         return torch.zeros((), dtype=torch.float64, device=optimizer.param_groups[0]["params"][0].device)
-    return torch.stack([n.float() for n in torch._foreach_norm(grads, math.inf)]).max().double()
+    ends = torch.stack([e.float() for g in grads for e in torch.aminmax(g)])  # (2 * tensors,) min, max
+    return ends.abs().max().double()
 
 
 def _host_values(hooks: dict) -> dict:
