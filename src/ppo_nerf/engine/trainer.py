@@ -325,8 +325,9 @@ def _gradient_max_abs(optimizer: torch.optim.Optimizer) -> torch.Tensor:
     """The largest gradient magnitude, () float64 (inf or nan where any gradient is not finite): one
     min-and-max reduction per tensor, a single read of the gradients (Adam's step reads them three times).
 
-    ``aminmax``, not the inf-norm: on the CPU ``_foreach_norm(grads, inf)`` takes 19 ms over the hash
-    table's 12 M gradients where ``aminmax`` takes 1.3 (docs/benchmarks.md, "The gradient guard");
+    ``aminmax``, not the inf-norm: on the CPU ``_foreach_norm(grads, inf)`` takes 22 ms over the hash
+    table's 12 M gradients where ``aminmax`` takes 1.9 (docs/hash_grid.md, "The grid's kernels in
+    vector lanes");
     both return NaN where any element is NaN."""
     grads = [q.grad for g in optimizer.param_groups for q in g["params"] if q.grad is not None and q.grad.numel()]
     if not grads:

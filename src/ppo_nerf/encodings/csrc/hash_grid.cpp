@@ -182,7 +182,7 @@ void backward_impl(const scalar_t* x, const scalar_t* grad_out, scalar_t* grad_t
 
 // ---------------------------------------------------------------- float32: 8 points a lane vector
 // Why: timed one level at a time (2^16 points, one thread), the scalar path takes about as long on a
-// dense level that sits in cache (1.04 ms) as on a hashed one (1.15): its instructions (the corners,
+// dense level that sits in cache (1.1 ms) as on a hashed one (1.3): its instructions (the corners,
 // the hash, the weights, one point at a time), not its memory, set the pace. Here the corners of 8
 // points are computed at once in GCC vector extensions (AVX2 with -march=native, SSE or NEON
 // elsewhere), and a row of F = 2 is read as one 8-byte word; the rows are still read and written
@@ -286,8 +286,9 @@ void forward_f32(const float* x, const float* table, float* out, int64_t n, cons
         for (int k = 0; k < 8; ++k) {
           vf w;
           std::memcpy(&w, b.w[k], sizeof(w));
-          const vf wlo = __builtin_shufflevector(w, w, 0, 0, 1, 1, 2, 2, 3, 3);
-          const vf whi = __builtin_shufflevector(w, w, 4, 4, 5, 5, 6, 6, 7, 7);
+          // each weight twice, once per feature (spelt out: __builtin_shufflevector needs GCC 12)
+          const vf wlo = {w[0], w[0], w[1], w[1], w[2], w[2], w[3], w[3]};
+          const vf whi = {w[4], w[4], w[5], w[5], w[6], w[6], w[7], w[7]};
           uint64_t r[kLanes];
           for (int j = 0; j < kLanes; ++j) std::memcpy(&r[j], table + int64_t(b.row[k][j]) * 2, 8);
           vf rlo, rhi;
