@@ -185,8 +185,7 @@ void backward_impl(const scalar_t* x, const scalar_t* grad_out, scalar_t* grad_t
 // dense level that sits in cache (1.1 ms) as on a hashed one (1.3): its instructions (the corners,
 // the hash, the weights, one point at a time), not its memory, set the pace. Here the corners of 8
 // points are computed at once in GCC vector extensions (AVX2 with -march=native, SSE or NEON
-// elsewhere), and a row of F = 2 is read as one 8-byte word; the rows are still read and written
-// one point at a time. Same maths and the same order of additions as the scalar path: rows are
+// elsewhere); the rows are still read and written one point at a time. Same maths and the same order of additions as the scalar path: rows are
 // computed in 32 bits (the hash's mask keeps only low bits, which 32-bit products get right;
 // lanes_path() checks that the table has fewer than 2^31 rows), the weights as wx * wy * wz.
 constexpr int kLanes = 8;
@@ -281,28 +280,6 @@ void forward_f32(const float* x, const float* table, float* out, int64_t n, cons
     const Level lv = levels[l];
     auto body = [&](const Block& b, int64_t i0, int lanes) {
       float* const o = out + (i0 * n_levels + l) * FT;  // point i0's features of level l
-      if (FT == 2) {  // a row is 8 bytes: read it whole, keep (f0, f1) pairs interleaved
-        vf lo = {}, hi = {};  // points 0-3 and 4-7, (f0, f1) each
-        for (int k = 0; k < 8; ++k) {
-          vf w;
-          std::memcpy(&w, b.w[k], sizeof(w));
-          // each weight twice, once per feature (spelt out: __builtin_shufflevector needs GCC 12)
-          const vf wlo = {w[0], w[0], w[1], w[1], w[2], w[2], w[3], w[3]};
-          const vf whi = {w[4], w[4], w[5], w[5], w[6], w[6], w[7], w[7]};
-          uint64_t r[kLanes];
-          for (int j = 0; j < kLanes; ++j) std::memcpy(&r[j], table + int64_t(b.row[k][j]) * 2, 8);
-          vf rlo, rhi;
-          std::memcpy(&rlo, r, sizeof(rlo));
-          std::memcpy(&rhi, r + 4, sizeof(rhi));
-          lo += wlo * rlo;
-          hi += whi * rhi;
-        }
-        float pairs[2 * kLanes];
-        std::memcpy(pairs, &lo, sizeof(lo));
-        std::memcpy(pairs + kLanes, &hi, sizeof(hi));
-        for (int j = 0; j < lanes; ++j) std::memcpy(o + j * n_levels * 2, pairs + 2 * j, 8);
-        return;
-      }
       vf acc[FT];
       for (int f = 0; f < FT; ++f) acc[f] = vf{};
       for (int k = 0; k < 8; ++k) {
