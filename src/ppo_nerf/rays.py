@@ -78,6 +78,12 @@ class RaySamples:
     def __len__(self) -> int:
         return self.ray_indices.shape[0]
 
+    def select(self, keep: torch.Tensor) -> "RaySamples":
+        """The samples where ``keep`` (S,) bool is True, still sorted; each extra (S, ...) indexed alike."""
+        idx = keep.nonzero(as_tuple=True)[0]
+        return RaySamples(self.ray_indices[idx], self.t_starts[idx], self.t_ends[idx], self.n_rays,
+                          extras={k: v[idx] for k, v in self.extras.items()})
+
     def positions(self, rays: RayBundle) -> torch.Tensor:
         """Interval midpoints in world space, (S, 3)."""
         t_mid = 0.5 * (self.t_starts + self.t_ends)

@@ -105,42 +105,55 @@ def volume_render(samples: RaySamples, sigmas: torch.Tensor, rgbs: torch.Tensor,
 def terminate_early(rays: RayBundle, starts: torch.Tensor, ends: torch.Tensor, keep: torch.Tensor,
                     density_fn: Optional[DensityFn], threshold: float, among: Optional[torch.Tensor] = None,
                     first_slice: int = 8) -> torch.Tensor:
-    """Early ray termination (Instant-NGP; nerfacc's ``render_visibility_from_density``): of the kept
-    intervals of dense (R, K) ``starts``/``ends``/``keep``, drop every one whose transmittance in front
-    of it is below ``threshold``, as it could add at most that much to the pixel. Returns the new
-    (R, K) mask (the caller packs it).
-
-    The density is evaluated front to back in slices of each ray's kept intervals (``first_slice`` of
-    them, then twice as many each round), and a ray whose transmittance has fallen below
-    ``threshold`` is not evaluated further: what lies behind an opaque surface (the far side of an
-    object, the space behind a wall) costs no density evaluation. The intervals kept are those of one
-    pass over them all. A round costs one host sync (its ``nonzero``), and there are at most
-    log2(K / first_slice + 1) rounds, however many samples there are.
+    """Early ray termination on dense (R, K) ``starts``/``ends``/``keep``: ``terminate_early_packed`` on
+    the kept intervals, returned as the new (R, K) mask (the caller packs it).
 
     ``among`` (R,) bool limits it to some rays (the PPO sampler's exploration rays); the others keep
     their mask. ``threshold <= 0`` or no ``density_fn`` returns ``keep`` itself.
     """
     if threshold <= 0 or density_fn is None:
         return keep
-    n, k = keep.shape
     keep = keep & (ends > starts)
     sel = keep if among is None else keep & among[:, None]  # (R, K) the intervals to decide
-    rank = torch.cumsum(keep, 1) - 1  # (R, K) place of each kept interval on its ray
-    depth = torch.zeros(n, dtype=torch.float64, device=keep.device)  # optical depth of each ray so far
-    alive = torch.ones(n, dtype=torch.bool, device=keep.device)
-    visible = keep & ~sel  # what is not decided stays; what is decided and never evaluated goes
+    ray_idx, bin_idx = sel.nonzero(as_tuple=True)  # row-major: sorted by ray, then by distance
+    candidates = RaySamples(ray_idx, starts[ray_idx, bin_idx], ends[ray_idx, bin_idx], len(rays))
+    visible = keep & ~sel  # what is not decided stays
+    visible[ray_idx, bin_idx] = terminate_early_packed(rays, candidates, density_fn, threshold, first_slice)
+    return visible
+
+
+def terminate_early_packed(rays: RayBundle, candidates: RaySamples, density_fn: DensityFn, threshold: float,
+                           first_slice: int = 8) -> torch.Tensor:
+    """Early ray termination (Instant-NGP; nerfacc's ``render_visibility_from_density``): which of the
+    packed ``candidates`` (S,) bool to keep, dropping every one whose transmittance in front of it is
+    below ``threshold``, as it could add at most that much to the pixel.
+
+    The density is evaluated front to back in slices of each ray's candidates (``first_slice`` of
+    them, then twice as many each round), and a ray whose transmittance has fallen below
+    ``threshold`` is not evaluated further: what lies behind an opaque surface (the far side of an
+    object, the space behind a wall) costs no density evaluation. The samples kept are those of one
+    pass over them all. A round costs one host sync (its ``nonzero``), and there are at most
+    log2(K / first_slice + 1) rounds for K candidates a ray, however many samples there are. Working
+    on the packed candidates, not on a dense (R, K) layout, keeps each round's bookkeeping to the
+    candidates: on lego, about 30 of a ray's 192 intervals (docs/benchmarks.md).
+    """
+    n, ray_idx = candidates.n_rays, candidates.ray_indices
+    offsets, _ = ray_offsets(ray_idx, n)
+    rank = torch.arange(len(ray_idx), device=ray_idx.device) - offsets[ray_idx]  # (S,) place on its ray
+    depth = torch.zeros(n, dtype=torch.float64, device=ray_idx.device)  # optical depth of each ray so far
+    alive = torch.ones(n, dtype=torch.bool, device=ray_idx.device)
+    visible = torch.zeros(len(ray_idx), dtype=torch.bool, device=ray_idx.device)  # never evaluated: dropped
     lo, width = 0, first_slice
-    while lo < k:
-        part = sel & (rank >= lo) & (rank < lo + width) & alive[:, None]
-        ray_idx, bin_idx = part.nonzero(as_tuple=True)  # the round's one host sync
-        if len(ray_idx) == 0:
+    while True:
+        part = ((rank >= lo) & (rank < lo + width) & alive[ray_idx]).nonzero(as_tuple=True)[0]  # one host sync
+        if len(part) == 0:
             break
-        t0, t1 = starts[ray_idx, bin_idx], ends[ray_idx, bin_idx]
-        x = points_along(rays.origins[ray_idx], rays.directions[ray_idx], 0.5 * (t0 + t1))
+        r, t0, t1 = ray_idx[part], candidates.t_starts[part], candidates.t_ends[part]
+        x = points_along(rays.origins[r], rays.directions[r], 0.5 * (t0 + t1))
         sigma_delta = (density_fn(x) * (t1 - t0)).double()
-        before = depth[ray_idx] + exclusive_segment_cumsum(sigma_delta, ray_idx, n)
-        visible[ray_idx, bin_idx] = torch.exp(-before) >= threshold
-        depth = depth + accumulate(sigma_delta, ray_idx, n)
+        before = depth[r] + exclusive_segment_cumsum(sigma_delta, r, n)
+        visible[part] = torch.exp(-before) >= threshold
+        depth = depth + accumulate(sigma_delta, r, n)
         alive = torch.exp(-depth) >= threshold
         lo, width = lo + width, 2 * width
     return visible

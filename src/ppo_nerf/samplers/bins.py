@@ -6,22 +6,32 @@ which the proposal sampler and the hierarchical one draw from."""
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 
 from ppo_nerf.rays import RayBundle, RaySamples
 from ppo_nerf.space import contracted_edges, contracted_position, contracted_span
 
 
-def uniform_bins(rays: RayBundle, n_bins: int, jitter: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def bin_shift(rays: RayBundle, jitter: bool) -> torch.Tensor:
+    """Each ray's shift of its bins (R,), in bins: one random fraction in [-0.5, 0.5) with ``jitter``
+    (stratified sampling), else 0."""
+    if jitter:
+        return torch.rand(len(rays), device=rays.near.device, dtype=rays.near.dtype) - 0.5
+    return torch.zeros_like(rays.near)
+
+
+def uniform_bins(rays: RayBundle, n_bins: int, jitter: bool,
+                 shift: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Dense bin edges of every ray: t_starts, t_ends (R, K), clamped to [near, far].
 
     Equal in distance on a bounded scene's rays; on an unbounded scene's, equal in the contracted
     layout's measure (``space.contracted_edges``), so they grow with the distance from the box.
-    ``jitter`` shifts each ray's bins by one random fraction of a bin (stratified sampling)."""
+    Each ray's bins are shifted by ``shift`` (R,) bins, or by ``bin_shift(rays, jitter)``."""
     n = len(rays)
-    shift = torch.zeros_like(rays.near)
-    if jitter:
-        shift = torch.rand(n, device=rays.near.device, dtype=rays.near.dtype) - 0.5
+    if shift is None:
+        shift = bin_shift(rays, jitter)
     if rays.unbounded:
         k = torch.arange(n_bins + 1, device=rays.origins.device, dtype=rays.near.dtype)
         edges = contracted_edges(rays, (k[None, :] + shift[:, None]) * (contracted_span(rays)[:, None] / n_bins))

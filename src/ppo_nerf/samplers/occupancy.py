@@ -22,9 +22,9 @@ from torch import nn
 
 from ppo_nerf import collectives
 from ppo_nerf.rays import RayBundle, RaySamples
-from ppo_nerf.rendering import DensityFn, alpha_from_density, terminate_early
+from ppo_nerf.rendering import DensityFn, alpha_from_density, terminate_early_packed
 from ppo_nerf.samplers.base import Sampler, hold
-from ppo_nerf.samplers.bins import pack_dense, uniform_bins
+from ppo_nerf.samplers.occupancy_march import march
 from ppo_nerf.space import SceneSpace
 
 
@@ -180,6 +180,7 @@ class OccupancyGridSampler(Sampler):
 
     @torch.no_grad()
     def sample(self, rays: RayBundle, density_fn: Optional[DensityFn] = None) -> RaySamples:
-        starts, ends = uniform_bins(rays, self.cfg.n_bins, self.training)
-        keep, _ = self.grid.along(rays, starts, ends, with_alpha=False)
-        return pack_dense(starts, ends, terminate_early(rays, starts, ends, keep, density_fn, self.cfg.early_termination))
+        candidates = march(rays, self.cfg.n_bins, self.training, self.grid)
+        if self.cfg.early_termination <= 0 or density_fn is None:
+            return candidates
+        return candidates.select(terminate_early_packed(rays, candidates, density_fn, self.cfg.early_termination))
