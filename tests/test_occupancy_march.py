@@ -81,18 +81,31 @@ def _slab(x):
 
 
 @pytest.mark.parametrize("threshold", [1e-4, 1e-2, 0.5])
-def test_packed_early_termination_equals_the_dense_one(threshold):
+def test_packed_early_termination_keeps_what_one_pass_over_every_candidate_keeps(threshold):
+    """The rounds (front to back, dead rays no longer evaluated) against a brute-force pass: each
+    candidate's transmittance in front of it, over all of its ray's candidates, at least ``threshold``."""
     r = random_rays(400, seed=11, inside=30)
     grid = random_grid(32, 0.6, seed=2)
     starts, ends = uniform_bins(r, 192, True)
     keep, _ = grid.along(r, starts, ends, with_alpha=False)
-    dense = pack_dense(starts, ends, terminate_early(r, starts, ends, keep, _slab, threshold))
     candidates = pack_dense(starts, ends, keep)
-    packed = candidates.select(terminate_early_packed(r, candidates, _slab, threshold))
-    assert torch.equal(packed.ray_indices, dense.ray_indices)
-    assert torch.equal(packed.t_starts, dense.t_starts)
-    assert torch.equal(packed.extras["bin_index"], dense.extras["bin_index"])
-    assert 0 < len(packed) < len(candidates)  # the slab stopped some rays
+    asked = []
+
+    def density(x):
+        asked.append(len(x))
+        return _slab(x)
+
+    visible = terminate_early_packed(r, candidates, density, threshold)
+    sigma_delta = (_slab(candidates.positions(r)) * (candidates.t_ends - candidates.t_starts)).double()
+    brute = torch.empty_like(sigma_delta)
+    for ray in range(len(r)):  # a plain loop per ray, nothing shared with the rounds
+        on = candidates.ray_indices == ray
+        brute[on] = torch.cumsum(sigma_delta[on], 0) - sigma_delta[on]
+    assert torch.equal(visible, torch.exp(-brute) >= threshold)
+    assert 0 < int(visible.sum()) < len(candidates)  # the slab stopped some rays
+    assert sum(asked) < len(candidates)  # and what lies behind it was never evaluated
+    dense = terminate_early(r, starts, ends, keep, _slab, threshold)  # the dense layout's wrapper
+    assert torch.equal(pack_dense(starts, ends, dense).t_starts, candidates.select(visible).t_starts)
 
 
 def test_the_grid_sampler_on_the_walk_equals_the_dense_pipeline():
@@ -107,3 +120,18 @@ def test_the_grid_sampler_on_the_walk_equals_the_dense_pipeline():
     keep, _ = grid.along(r, starts, ends, with_alpha=False)
     want = pack_dense(starts, ends, terminate_early(r, starts, ends, keep, _slab, cfg.early_termination))
     assert torch.equal(got.ray_indices, want.ray_indices) and torch.equal(got.t_ends, want.t_ends)
+
+
+def test_without_the_cpp_walk_the_reference_runs(monkeypatch):
+    """No compiler (or PPO_NERF_NO_CPP): the reference's samples, and no error."""
+    from ppo_nerf import native
+
+    monkeypatch.setenv("PPO_NERF_NO_CPP", "1")
+    monkeypatch.setattr(occupancy_march, "EXTENSION", native.Extension("occupancy_march", occupancy_march.EXTENSION.source))
+    r = random_rays(50, seed=9)
+    grid = random_grid(16, 0.5, seed=3)
+    assert not occupancy_march.fast_path_applies(r)
+    got = occupancy_march.march(r, 192, False, grid)
+    want = occupancy_march.march_reference(r, 192, bin_shift(r, False), grid)
+    assert torch.equal(got.t_starts, want.t_starts) and torch.equal(got.ray_indices, want.ray_indices)
+    assert occupancy_march.EXTENSION.error == "disabled by PPO_NERF_NO_CPP"
