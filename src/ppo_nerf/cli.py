@@ -184,9 +184,6 @@ def _add_train(sub) -> None:
     s.add_argument("--color-basis", choices=["rgb", "opponent"], default=None,
                    help="the colour MLP's output axes: rgb, or opponent (luminance and two chroma axes, the same "
                         "colours, other Adam steps; no gain measured, docs/captures.md) (default: rgb)")
-    s.add_argument("--pixel-jitter", action=argparse.BooleanOptionalAction, default=None,
-                   help="each training ray through a random point of its pixel, not its centre (Instant-NGP's "
-                        "training rays; default: off; docs/benchmarks.md has what it does on lego)")
     s.add_argument("--cull-unseen", action=argparse.BooleanOptionalAction, default=None,
                    help="keep the occupancy grid's cells that no training camera sees empty (default: off; on buddha "
                         "and the room it changed no held-out pixel, docs/captures.md)")

@@ -65,7 +65,6 @@ CONFIG_FLAGS = (
     ConfigFlag("lr_final_factor", "train.lr_final_factor", "fixed"),
     ConfigFlag("coarse_to_fine", "model.ngp.coarse_to_fine", "fixed"),
     ConfigFlag("color_basis", "model.ngp.color_basis", "fixed"),
-    ConfigFlag("pixel_jitter", "train.pixel_jitter", "fixed"),
     ConfigFlag("cull_unseen", "model.sampler.occupancy.cull_unseen", "fixed"),  # whichever grid the preset has
     ConfigFlag("cull_unseen", "model.sampler.ppo.occupancy.cull_unseen", "fixed"),
     ConfigFlag("keep_every", "train.keep_every", "set"),

@@ -96,10 +96,6 @@ class TrainConfig:
     max_rays: Size = AUTO
     """Largest ray batch; "auto" (resolved when training starts and saved): 2^14 on a CPU (4096 for
     the nerf field), 2^18 on CUDA (4096 for the nerf field, the paper's batch)."""
-    pixel_jitter: bool = False
-    """Each training ray passes through a random point of its pixel, not its centre (Instant-NGP's
-    training rays): a downscaled image's pixel is the mean over its area, and rays through the
-    centres alone leave the field unconstrained between them. Evaluation always uses the centres."""
     random_background: bool = True
     """Composite training images on a random colour per ray, so the field must learn empty space
     as transparent (evaluation always uses the dataset's background, white for synthetic scenes)."""

@@ -135,7 +135,7 @@ def terminate_early_packed(rays: RayBundle, candidates: RaySamples, density_fn: 
     pass over them all. A round costs one host sync (its ``nonzero``), and there are at most
     log2(K / first_slice + 1) rounds for K candidates a ray, however many samples there are. Working
     on the packed candidates, not on a dense (R, K) layout, keeps each round's bookkeeping to the
-    candidates: on lego, about 30 of a ray's 192 intervals (docs/benchmarks.md).
+    candidates: on a trained lego field, about 10 of a ray's 192 intervals (benchmarks/occupancy_walk.py).
     """
     n, ray_idx = candidates.n_rays, candidates.ray_indices
     offsets, _ = ray_offsets(ray_idx, n)

@@ -179,8 +179,7 @@ def generate_rays(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """World-space rays through pixel centres.
 
-    cam_idx: (R,) integer camera indices; px, py: (R,) columns and rows, integers for the pixels'
-    centres (a fractional px, py goes through px + 0.5, py + 0.5 in the image: ``PixelSampler``'s jitter).
+    cam_idx, px, py: (R,) integer camera indices, columns and rows.
     Returns origins (R, 3) and unit directions (R, 3), float32, on the cameras' device.
     Where ``cameras.distortion`` is set, pixel positions are undistorted first (Newton, 10 its).
     """

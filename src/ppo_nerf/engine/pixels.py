@@ -37,14 +37,13 @@ def locate(idx: torch.Tensor, starts: torch.Tensor, widths: torch.Tensor
 class PixelSampler:
     """Draws pixels uniformly over every image of a split, so each batch mixes many cameras."""
 
-    def __init__(self, data: SceneDataset, device: torch.device, jitter: bool = False):
+    def __init__(self, data: SceneDataset, device: torch.device):
         self.cameras = data.cameras.to(device)
         self.rgba = flat_pixels(data.images).to(device)  # (P, 4)
         counts = data.cameras.widths * data.cameras.heights
         self.widths = data.cameras.widths.to(device)
         self.starts = (torch.cumsum(counts, 0) - counts).to(device)
         self.device = device
-        self.jitter = jitter  # rays through a random point of each pixel, not its centre
         # The positions of known depth (a sparse map's few, or every pixel of a true one): (D, 3) x, y,
         # distance, and each one's image; what depth_rays draws from (None where the data has no depth).
         self.depth, self.depth_image = None, None
@@ -65,9 +64,6 @@ class PixelSampler:
 
     def _rays(self, idx: torch.Tensor, space: SceneSpace) -> RayBundle:
         img, px, py = locate(idx, self.starts, self.widths)
-        if self.jitter:  # generate_rays adds half a pixel: offsets in [-0.5, 0.5) cover the pixel
-            offsets = torch.rand(2, len(idx), device=self.device) - 0.5
-            px, py = px + offsets[0], py + offsets[1]
         o, d = generate_rays(self.cameras, img, px, py)
         rays = space.ray_bundle(o, d)
         rays.camera_indices = img  # (n_rays,) long

@@ -133,7 +133,7 @@ class Trainer:
         if world.is_main:
             save_config(run_dir, cfg)
             write_scene_info(run_dir, train_data)
-        self.pixels = PixelSampler(train_data, device, jitter=cfg.train.pixel_jitter)
+        self.pixels = PixelSampler(train_data, device)
         if cfg.train.depth_loss > 0 and not self.pixels.has_depth:
             self.say(f"note: depth loss {cfg.train.depth_loss:g} asked for, but {cfg.data} has no depth maps "
                      "(process-data writes them): training without it")

@@ -7,7 +7,8 @@ Two implementations, held equal bit for bit by the tests:
   ``uniform_bins``, the grid read at their midpoints (``OccupancyGrid.along``), ``pack_dense``;
 - the C++ walk (``csrc/occupancy_march.cpp``; CPU, float32, bounded scenes): the same intervals and
   cells computed ray by ray, nothing (R, K)-sized but one byte per candidate. On a lego step the
-  dense candidates are ~1 M midpoints, cell indices and masks, to keep ~4 % of them.
+  dense candidates are ~1 M midpoints, cell indices and masks, to keep ~5 % of them (10 of a ray's
+  192 on a trained lego field, benchmarks/occupancy_walk.py).
 
 ``march`` takes the C++ walk where it applies and the extension builds (``ppo_nerf.native``), the
 reference elsewhere; both draw the same jitter (``bin_shift``), so a seed gives the same samples.

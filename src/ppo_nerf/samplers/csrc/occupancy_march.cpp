@@ -4,7 +4,7 @@
 // For each ray, its n_bins equal intervals between near and far (each shifted by the ray's jitter
 // and clamped to the segment), the grid cell at each interval's midpoint, and the intervals whose
 // cell is occupied, packed ray by ray. The torch path builds all R x n_bins candidates (their
-// midpoints, cells, masks: ~1 M of each on a lego step) to keep ~4 % of them; here nothing of that
+// midpoints, cells, masks: ~1 M of each on a lego step) to keep ~5 % of them; here nothing of that
 // size is materialised beyond one byte per candidate.
 //
 // Built with -ffp-contract=off: each float operation rounds as torch's separate ops do (no fused
