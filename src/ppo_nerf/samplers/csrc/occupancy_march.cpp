@@ -54,8 +54,10 @@ struct Walk {
 std::vector<torch::Tensor> march(torch::Tensor origins, torch::Tensor directions, torch::Tensor near,
                                  torch::Tensor far, torch::Tensor shift, torch::Tensor binary,
                                  torch::Tensor aabb, int64_t resolution, int64_t n_bins) {
-  TORCH_CHECK(origins.scalar_type() == torch::kFloat32 && binary.scalar_type() == torch::kBool,
-              "march: float32 rays and a bool grid");
+  for (const auto& t : {origins, directions, near, far, shift})
+    TORCH_CHECK(t.scalar_type() == torch::kFloat32 && t.device().is_cpu(), "march: float32 rays on the CPU");
+  TORCH_CHECK(binary.scalar_type() == torch::kBool && binary.numel() == resolution * resolution * resolution,
+              "march: a bool grid of resolution^3 cells");
   origins = origins.contiguous();
   directions = directions.contiguous();
   near = near.contiguous();
