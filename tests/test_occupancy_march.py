@@ -95,7 +95,7 @@ def test_packed_early_termination_keeps_what_one_pass_over_every_candidate_keeps
         asked.append(len(x))
         return _slab(x)
 
-    visible = terminate_early_packed(r, candidates, density, threshold)
+    visible = terminate_early_packed(r, candidates, density, threshold, 192)
     sigma_delta = (_slab(candidates.positions(r)) * (candidates.t_ends - candidates.t_starts)).double()
     brute = torch.empty_like(sigma_delta)
     for ray in range(len(r)):  # a plain loop per ray, nothing shared with the rounds

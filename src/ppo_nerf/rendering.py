@@ -118,12 +118,13 @@ def terminate_early(rays: RayBundle, starts: torch.Tensor, ends: torch.Tensor, k
     ray_idx, bin_idx = sel.nonzero(as_tuple=True)  # row-major: sorted by ray, then by distance
     candidates = RaySamples(ray_idx, starts[ray_idx, bin_idx], ends[ray_idx, bin_idx], len(rays))
     visible = keep & ~sel  # what is not decided stays
-    visible[ray_idx, bin_idx] = terminate_early_packed(rays, candidates, density_fn, threshold, first_slice)
+    visible[ray_idx, bin_idx] = terminate_early_packed(rays, candidates, density_fn, threshold, keep.shape[1],
+                                                       first_slice)
     return visible
 
 
 def terminate_early_packed(rays: RayBundle, candidates: RaySamples, density_fn: DensityFn, threshold: float,
-                           first_slice: int = 8) -> torch.Tensor:
+                           most_per_ray: int, first_slice: int = 8) -> torch.Tensor:
     """Early ray termination (Instant-NGP; nerfacc's ``render_visibility_from_density``): which of the
     packed ``candidates`` (S,) bool to keep, dropping every one whose transmittance in front of it is
     below ``threshold``, as it could add at most that much to the pixel.
@@ -133,7 +134,8 @@ def terminate_early_packed(rays: RayBundle, candidates: RaySamples, density_fn: 
     ``threshold`` is not evaluated further: what lies behind an opaque surface (the far side of an
     object, the space behind a wall) costs no density evaluation. The samples kept are those of one
     pass over them all. A round costs one host sync (its ``nonzero``), and there are at most
-    log2(K / first_slice + 1) rounds for K candidates a ray, however many samples there are. Working
+    log2(K / first_slice + 1) rounds for ``most_per_ray`` = K candidates a ray at most (the sampler's
+    bins), however many samples there are. Working
     on the packed candidates, not on a dense (R, K) layout, keeps each round's bookkeeping to the
     candidates: on a trained lego field, about 10 of a ray's 192 intervals (benchmarks/occupancy_walk.py).
     """
@@ -144,7 +146,7 @@ def terminate_early_packed(rays: RayBundle, candidates: RaySamples, density_fn: 
     alive = torch.ones(n, dtype=torch.bool, device=ray_idx.device)
     visible = torch.zeros(len(ray_idx), dtype=torch.bool, device=ray_idx.device)  # never evaluated: dropped
     lo, width = 0, first_slice
-    while True:
+    while lo < most_per_ray:  # no round past the last possible rank: that would be a sync for nothing
         part = ((rank >= lo) & (rank < lo + width) & alive[ray_idx]).nonzero(as_tuple=True)[0]  # one host sync
         if len(part) == 0:
             break

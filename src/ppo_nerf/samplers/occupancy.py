@@ -183,4 +183,5 @@ class OccupancyGridSampler(Sampler):
         candidates = march(rays, self.cfg.n_bins, self.training, self.grid)
         if self.cfg.early_termination <= 0 or density_fn is None:
             return candidates
-        return candidates.select(terminate_early_packed(rays, candidates, density_fn, self.cfg.early_termination))
+        return candidates.select(terminate_early_packed(rays, candidates, density_fn, self.cfg.early_termination,
+                                                        self.cfg.n_bins))
