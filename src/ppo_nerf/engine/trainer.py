@@ -52,6 +52,8 @@ from ppo_nerf.fields.precision import describe, resolve_precision
 from ppo_nerf.files import write_json
 from ppo_nerf.models import Model
 from ppo_nerf.pipeline import build_model, fit_to_scene, model_state, restore_model, save_config
+from ppo_nerf.samplers import occupancy_march
+from ppo_nerf.samplers.occupancy import OccupancyGridSampler
 from ppo_nerf.samplers.visibility import cells_seen
 from ppo_nerf.sizes import render_chunk, training_sizes
 
@@ -105,6 +107,8 @@ class Trainer:
         for enc in model.modules():  # on the CPU, the C++ hash grid is built (or loaded) here, not in the clock
             if isinstance(enc, HashGridEncoding):
                 enc.backend_for(device)
+        if isinstance(model.sampler, OccupancyGridSampler) and device.type == "cpu" and not model.space.unbounded:
+            occupancy_march.EXTENSION.load()  # the grid's C++ walk likewise (its first march would build it)
         self.optimizer = make_optimizer(model, cfg.train)
         self.progress = train_state.Progress(n_rays=cfg.train.initial_rays)
         self.last_saved: Optional[Path] = None
