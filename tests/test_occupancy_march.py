@@ -1,5 +1,6 @@
-"""The occupancy grid's C++ walk against its torch reference (samplers/occupancy_march.py), and the
-packed early termination against the dense one it replaced on the grid's sampler."""
+"""The occupancy grid's C++ walk against its torch reference (samplers/occupancy_march.py), the
+packed early termination against a brute-force pass, and the grid's sampler against the dense
+pipeline it replaced."""
 
 import pytest
 import torch
